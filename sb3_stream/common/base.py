@@ -1,0 +1,481 @@
+"""
+The shared base of the stream-x algorithms: an SB3 ``BaseAlgorithm`` whose ``learn`` loop makes one
+update per environment step, with no buffer, no batch and no target network.
+
+Subclasses implement three hooks:
+
+- ``_setup_model()`` building the policy (and its stream optimizer) from attributes only,
+- ``_make_learner()`` returning the per-step learner (autograd reference or fused kernel),
+- ``_stream_step(obs)`` choosing the action and ``_stream_update(...)`` applying the algorithm's
+  update to one transition; both run inside :meth:`StreamAlgorithm.learn`.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import pathlib
+import sys
+import time
+import warnings
+from abc import abstractmethod
+from collections.abc import Iterable
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+import torch
+from gymnasium import spaces
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.utils import safe_mean
+from stable_baselines3.common.vec_env import VecEnv, VecNormalize, unwrap_vec_normalize
+
+from sb3_stream.common.normalize import StreamNormalize, check_finite
+from sb3_stream.common.utils import DivergenceError, check_finite_parameters, configure_single_sample_torch
+
+SelfStreamAlgorithm = TypeVar("SelfStreamAlgorithm", bound="StreamAlgorithm")
+
+BACKENDS = ("auto", "fused", "autograd")
+
+
+class StepStatistics:
+    """Sums of per-update quantities between two ``dump_logs`` calls (cheap to update every step)."""
+
+    def __init__(self) -> None:
+        self.sums: dict[str, float] = {}
+        self.count = 0
+
+    def add(self, **values: float) -> None:
+        self.count += 1
+        sums = self.sums
+        for key, value in values.items():
+            sums[key] = sums.get(key, 0.0) + value
+
+    def means(self) -> dict[str, float]:
+        if self.count == 0:
+            return {}
+        return {key: value / self.count for key, value in self.sums.items()}
+
+    def clear(self) -> None:
+        self.sums = {}
+        self.count = 0
+
+
+class StreamAlgorithm(BaseAlgorithm):
+    """
+    Base class of the stream-x algorithms (one transition, one update).
+
+    :param policy: the policy model (a name from ``policy_aliases`` or a class)
+    :param env: the environment (a Gymnasium env, a VecEnv with one env, or a registered id)
+    :param learning_rate: step size α of the optimizer (ObGD: 1.0 in the paper); a constant or a
+        schedule of the remaining progress (from 1 to 0)
+    :param gamma: discount factor γ
+    :param lamda: eligibility-trace decay λ
+    :param optimizer: ``"ObGD"`` (the paper's), ``"AdaptiveObGD"``, ``"Adam"`` or ``"SGD"`` (the
+        "classic" ablations with traces), or a stream optimizer class
+    :param optimizer_kwargs: extra keyword arguments of the optimizer (e.g. ``betas`` for Adam)
+    :param layer_norm: LayerNorm (no affine, per sample) before every hidden LeakyReLU
+    :param sparse_init: SparseInit (sparsity ``policy_kwargs["sparsity"]``, 0.9 by default) instead of
+        dense LeCun-uniform initialization
+    :param normalize_observations: Welford observation normalization (wraps the env in
+        :class:`~sb3_stream.common.normalize.StreamNormalize` unless it already has a ``VecNormalize``)
+    :param scale_rewards: scale rewards by the running std of the discounted return trace
+    :param time_feature: append the time feature: ``True``, ``False`` or ``"auto"`` (when the env has a
+        time limit)
+    :param backend: ``"auto"`` (fused kernel when the network is supported, autograd otherwise),
+        ``"fused"`` (raise if unsupported) or ``"autograd"``
+    :param num_threads: torch threads during ``learn`` (1: single samples gain nothing from more)
+    :param stats_window_size: window size for the rollout logging (episodes)
+    :param tensorboard_log: the log location for tensorboard (if None, no logging)
+    :param policy_kwargs: additional arguments to be passed to the policy on creation
+    :param verbose: 0 no output, 1 info messages, 2 debug messages
+    :param seed: seed for the pseudo random generators
+    :param device: device for the networks; stream learning runs best on ``"cpu"``
+    :param _init_setup_model: whether or not to build the network at the creation of the instance
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {}
+    #: action space types the algorithm accepts
+    accepted_action_spaces: ClassVar[tuple[type[spaces.Space], ...]] = (spaces.Box, spaces.Discrete)
+    #: default of ``time_feature`` for the algorithm
+    policy: BasePolicy
+
+    def __init__(
+        self,
+        policy: str | type[BasePolicy],
+        env: GymEnv | str | None,
+        learning_rate: float | Schedule = 1.0,
+        gamma: float = 0.99,
+        lamda: float = 0.8,
+        optimizer: str | type[torch.optim.Optimizer] = "ObGD",
+        optimizer_kwargs: dict[str, Any] | None = None,
+        layer_norm: bool = True,
+        sparse_init: bool = True,
+        normalize_observations: bool = True,
+        scale_rewards: bool = True,
+        time_feature: bool | str = "auto",
+        backend: str = "auto",
+        num_threads: int | None = 1,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: torch.device | str = "cpu",
+        _init_setup_model: bool = True,
+    ) -> None:
+        if not (0.0 <= gamma <= 1.0):
+            raise ValueError(f"Invalid gamma={gamma!r}: expected a number in [0, 1]")
+        if not (0.0 <= lamda <= 1.0):
+            raise ValueError(f"Invalid lamda={lamda!r}: expected a number in [0, 1]")
+        if backend not in BACKENDS:
+            raise ValueError(f"Invalid backend={backend!r}: expected one of {BACKENDS}")
+        if time_feature not in (True, False, "auto"):
+            raise ValueError(f"Invalid time_feature={time_feature!r}: expected True, False or 'auto'")
+        super().__init__(
+            policy=policy,
+            env=env,
+            learning_rate=learning_rate,
+            policy_kwargs=policy_kwargs,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            verbose=verbose,
+            device=device,
+            support_multi_env=False,
+            seed=seed,
+        )
+        self.gamma = gamma
+        self.lamda = lamda
+        self.optimizer = optimizer
+        self.optimizer_kwargs = {} if optimizer_kwargs is None else dict(optimizer_kwargs)
+        self.layer_norm = layer_norm
+        self.sparse_init = sparse_init
+        self.normalize_observations = normalize_observations
+        self.scale_rewards = scale_rewards
+        self.time_feature = time_feature
+        self.backend = backend
+        self.num_threads = num_threads
+        #: statistics of the normalization wrapper, filled on save so that load can restore them
+        self.normalization_state: dict[str, Any] | None = None
+        #: random generator of exploration (its state is saved with the model)
+        self.rng = np.random.default_rng(seed)
+        self.learner: Any = None
+        self.learner_backend: str | None = None
+        self._step_stats = StepStatistics()
+        if self.env is not None:
+            self._check_spaces()
+            self._wrap_stream_env()
+        if _init_setup_model:
+            self._setup_model()
+
+    # ------------------------------------------------------------------ environment
+    def _check_spaces(self) -> None:
+        if not isinstance(self.action_space, self.accepted_action_spaces):
+            accepted = ", ".join(space.__name__ for space in self.accepted_action_spaces)
+            raise ValueError(
+                f"{type(self).__name__} does not support the action space {self.action_space}: accepted are {accepted}"
+            )
+        if not isinstance(self.observation_space, spaces.Box):
+            raise ValueError(
+                f"{type(self).__name__} supports Box observation spaces only, not {self.observation_space}. "
+                "Flatten Dict observations (gymnasium.wrappers.FlattenObservation) or one-hot encode Discrete ones."
+            )
+
+    def _wrap_stream_env(self) -> None:
+        """Wrap ``self.env`` in :class:`StreamNormalize` (unless it already has a ``VecNormalize``)."""
+        assert self.env is not None
+        existing = unwrap_vec_normalize(self.env)
+        if existing is not None:
+            if not isinstance(existing, StreamNormalize):
+                warnings.warn(
+                    f"The environment already has a {type(existing).__name__}; it is used instead of the paper's "
+                    "Welford normalization (StreamNormalize).",
+                    stacklevel=3,
+                )
+        elif self.normalize_observations or self.scale_rewards or self.time_feature is not False:
+            wrapped = StreamNormalize(
+                self.env,
+                norm_obs=self.normalize_observations,
+                norm_reward=self.scale_rewards,
+                gamma=self.gamma,
+                time_feature=self.time_feature,
+            )
+            if self.normalization_state is not None:
+                wrapped.set_statistics(self.normalization_state)
+            if self.normalize_observations or self.scale_rewards or wrapped.time_feature:
+                self.env = wrapped
+        self._vec_normalize_env = unwrap_vec_normalize(self.env)
+        self.observation_space = self.env.observation_space
+
+    def wrap_eval_env(self, env: GymEnv | str) -> VecEnv:
+        """
+        Wrap an evaluation environment like the training one (same normalization and time feature,
+        statistics frozen, rewards unscaled), ready for ``EvalCallback`` or ``evaluate_policy``.
+        ``EvalCallback`` copies the training statistics into it before every evaluation.
+        """
+        from stable_baselines3.common.base_class import maybe_make_env
+
+        venv = self._wrap_env(maybe_make_env(env, self.verbose), self.verbose)
+        train_norm = self._vec_normalize_env
+        if isinstance(train_norm, StreamNormalize):
+            wrapped = StreamNormalize(
+                venv,
+                training=False,
+                norm_obs=train_norm.norm_obs,
+                norm_reward=False,
+                gamma=train_norm.gamma,
+                epsilon=train_norm.epsilon,
+                time_feature=train_norm.time_feature,
+                max_episode_steps=train_norm.max_episode_steps,
+            )
+            wrapped.obs_rms = train_norm.obs_rms.copy()
+            return wrapped
+        return venv
+
+    def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
+        """
+        Set the environment, wrapped like at construction (normalization with the model's saved
+        statistics, time feature); an env that already has a ``VecNormalize`` is used as is.
+        """
+        from stable_baselines3.common.base_class import maybe_make_env
+
+        venv = self._wrap_env(maybe_make_env(env, self.verbose), self.verbose)
+        if self.learner is not None:
+            self.learner = None
+        previous_space = self.observation_space
+        self.env = venv
+        self._wrap_stream_env()
+        self.observation_space = previous_space
+        super().set_env(self.env, force_reset=force_reset)
+
+    # ------------------------------------------------------------------ model
+    @abstractmethod
+    def _setup_model(self) -> None:
+        """Build the policy and its stream optimizer from the attributes (also called by ``load``)."""
+
+    def _setup_stream_model(self) -> None:
+        """Common part of ``_setup_model``: schedules, seeding, threads."""
+        configure_single_sample_torch(self.num_threads)
+        self._setup_lr_schedule()
+        self.set_random_seed(self.seed)
+        self._constant_lr = not callable(self.learning_rate)
+        self.learner = None
+        self.learner_backend = None
+        self._step_stats = StepStatistics()
+
+    @abstractmethod
+    def _make_learner(self, backend: str) -> tuple[Any, str]:
+        """
+        Build the per-step learner for ``backend`` (``"auto"``, ``"fused"`` or ``"autograd"``).
+
+        :return: the learner and a message explaining the choice (logged)
+        """
+
+    def _build_learner(self) -> None:
+        self.learner, reason = self._make_learner(self.backend)
+        self.learner_backend = self.learner.backend
+        if self.verbose >= 1:
+            print(f"{type(self).__name__}: {self.learner_backend} update backend ({reason})")
+        self._backend_reason = reason
+
+    @abstractmethod
+    def _reset_traces(self) -> None:
+        """Zero every eligibility trace (episode boundary outside the learn loop, e.g. env reset)."""
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "learner", "_step_stats"]
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        return ["policy", "policy.optimizer"], []
+
+    # ------------------------------------------------------------------ per-step hooks
+    @abstractmethod
+    def _stream_step(self, obs: np.ndarray) -> tuple[Any, np.ndarray]:
+        """
+        Choose the action for observation ``obs`` (shape ``(1, *obs_shape)``).
+
+        :return: the action as the learner needs it, and the batch of actions for ``env.step``
+        """
+
+    @abstractmethod
+    def _stream_update(
+        self,
+        obs: np.ndarray,
+        action: Any,
+        reward: float,
+        next_obs: np.ndarray,
+        terminated: bool,
+        done: bool,
+        new_obs: np.ndarray,
+    ) -> None:
+        """
+        Learn from one transition ``(S, A, R, S′)``.
+
+        :param obs: S
+        :param action: A as returned by :meth:`_stream_step`
+        :param reward: R (scaled when reward scaling is on)
+        :param next_obs: S′ (the terminal observation at an episode end)
+        :param terminated: S′ is terminal (``v̂(S′) = 0``); ``False`` on a time-limit truncation
+        :param done: the episode ended (terminated or truncated): traces are reset after the update
+        :param new_obs: the observation the agent acts on next (the first one of the next episode if ``done``)
+        """
+
+    def _raise_divergence(self, delta: float, trace_norm: float) -> None:
+        raise DivergenceError(
+            f"{type(self).__name__} diverged at step {self.num_timesteps}: TD error δ={delta!r}, trace L1 norm "
+            f"‖z‖₁={trace_norm!r}. The update was not applied. Typical causes: a step size too large for the "
+            "optimizer (e.g. Adam without ObGD), unnormalized inputs, or non-finite network outputs."
+        )
+
+    # ------------------------------------------------------------------ learn
+    def learn(
+        self: SelfStreamAlgorithm,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int | None = 10,
+        tb_log_name: str = "Stream",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfStreamAlgorithm:
+        """
+        Learn from ``total_timesteps`` environment steps, one update per step.
+
+        :param total_timesteps: number of environment steps
+        :param callback: callback(s) called after every step (after its update)
+        :param log_interval: dump the logs every ``log_interval`` episodes (``None``: never)
+        :param tb_log_name: name of the TensorBoard run
+        :param reset_num_timesteps: start counting from 0 (and reset the env and the traces)
+        :param progress_bar: display a progress bar (tqdm / rich)
+        :return: the trained model
+        """
+        if self.env is None:
+            raise ValueError("This model has no environment: pass one to load() or call set_env() before learn()")
+        configure_single_sample_torch(self.num_threads)
+        env_was_reset = reset_num_timesteps or self._last_obs is None
+        total_timesteps, callback = self._setup_learn(
+            total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
+        )
+        if env_was_reset:
+            self._reset_traces()
+        self._build_learner()
+        self.logger.record("config/backend", self.learner_backend, exclude="stdout")
+        self._learn_start_time = time.time_ns()
+        self._learn_start_steps = self.num_timesteps
+
+        callback.on_training_start(locals(), globals())
+        callback.on_rollout_start()
+        env = self.env
+        assert env is not None
+        check_inputs = not isinstance(self._vec_normalize_env, StreamNormalize)
+        while self.num_timesteps < total_timesteps:
+            obs = self._last_obs
+            actions, env_actions = self._stream_step(obs)  # type: ignore[arg-type]
+            new_obs, rewards, dones, infos = env.step(env_actions)
+            if check_inputs:
+                check_finite(new_obs, rewards)
+            self.num_timesteps += 1
+            done = bool(dones[0])
+            if done:
+                info = infos[0]
+                next_obs = info["terminal_observation"][None]
+                terminated = not info.get("TimeLimit.truncated", False)
+            else:
+                next_obs, terminated = new_obs, False
+            self._stream_update(obs, actions, float(rewards[0]), next_obs, terminated, done, new_obs)  # type: ignore[arg-type]
+            self._last_obs = new_obs  # type: ignore[assignment]
+            self._last_episode_starts = dones
+            self._update_current_progress_remaining(self.num_timesteps, total_timesteps)
+            if not self._constant_lr:
+                self._update_learning_rate(self.policy.optimizer)
+
+            callback.update_locals(locals())
+            if not callback.on_step():
+                break
+            self._update_info_buffer(infos, dones)
+            if done:
+                self._episode_num += 1
+                if log_interval is not None and self._episode_num % log_interval == 0:
+                    self.dump_logs()
+
+        callback.on_rollout_end()
+        callback.on_training_end()
+        return self
+
+    def _record_step_statistics(self) -> None:
+        """Write the means of the per-update statistics (subclasses add their own keys)."""
+        for key, value in self._step_stats.means().items():
+            self.logger.record(f"train/{key}", value)
+        self._step_stats.clear()
+
+    def dump_logs(self) -> None:
+        """Write the logs: episodes, speed, per-update statistics (also called by ``LogEveryNTimesteps``)."""
+        assert self.ep_info_buffer is not None
+        time_elapsed = max((time.time_ns() - self.start_time) / 1e9, sys.float_info.epsilon)
+        fps = int((self.num_timesteps - self._num_timesteps_at_start) / time_elapsed)
+        self.logger.record("time/episodes", self._episode_num, exclude="tensorboard")
+        if len(self.ep_info_buffer) > 0 and len(self.ep_info_buffer[0]) > 0:
+            self.logger.record("rollout/ep_rew_mean", safe_mean([ep_info["r"] for ep_info in self.ep_info_buffer]))
+            self.logger.record("rollout/ep_len_mean", safe_mean([ep_info["l"] for ep_info in self.ep_info_buffer]))
+        self.logger.record("time/fps", fps)
+        self.logger.record("time/steps_per_second", fps)
+        self.logger.record("time/time_elapsed", int(time_elapsed), exclude="tensorboard")
+        self.logger.record("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
+        self.logger.record("train/learning_rate", self.lr_schedule(self._current_progress_remaining))
+        self.logger.record("train/n_updates", self._n_updates)
+        self._record_step_statistics()
+        check_finite_parameters(self.policy)
+        self.logger.dump(step=self.num_timesteps)
+
+    # ------------------------------------------------------------------ save / load
+    def save(
+        self,
+        path: str | pathlib.Path | io.BufferedIOBase,
+        exclude: Iterable[str] | None = None,
+        include: Iterable[str] | None = None,
+    ) -> None:
+        """
+        Save the model (weights, traces, optimizer state, counters, exploration RNG and the
+        normalization statistics) to a zip file. Refuses to save diverged (non-finite) weights.
+        """
+        check_finite_parameters(self.policy)
+        if isinstance(self._vec_normalize_env, StreamNormalize):
+            self.normalization_state = self._vec_normalize_env.get_statistics()
+        super().save(path, exclude=exclude, include=include)
+
+    @classmethod
+    def load(  # type: ignore[override]
+        cls: type[SelfStreamAlgorithm],
+        path: str | pathlib.Path | io.BufferedIOBase,
+        env: GymEnv | None = None,
+        device: torch.device | str = "cpu",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        **kwargs: Any,
+    ) -> SelfStreamAlgorithm:
+        """
+        Load a model saved with :meth:`save`. A raw environment passed as ``env`` is wrapped with the
+        saved normalization statistics (so training and evaluation continue exactly).
+        """
+        model = super().load(
+            path, env=None, device=device, custom_objects=custom_objects, print_system_info=print_system_info, **kwargs
+        )
+        if env is not None:
+            model.set_env(env, force_reset=force_reset)
+        return model
+
+    @property
+    def normalization_env(self) -> VecNormalize | None:
+        """The normalization wrapper of the training env (``StreamNormalize`` by default)."""
+        return self._vec_normalize_env
+
+
+def sign(x: float) -> float:
+    """``sign(x)`` with ``sign(0) = 0`` (as in the paper's entropy term)."""
+    return (x > 0.0) - (x < 0.0)
+
+
+def is_finite(*values: float) -> bool:
+    """True when every value is a finite float."""
+    return all(math.isfinite(v) for v in values)

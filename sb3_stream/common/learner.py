@@ -1,0 +1,106 @@
+"""
+The learner interface: the per-step math of the stream-x algorithms (forward passes, gradients into
+the eligibility traces, the ObGD step) behind two small classes, so that a fused kernel can replace
+the autograd reference without touching the algorithm classes.
+
+Contract shared by all learners:
+
+- A learner works on the parameters of an SB3 policy and on the traces kept in the policy's stream
+  optimizer (``optimizer.state[p]["eligibility_trace"]``); it updates them in place, so ``predict``,
+  ``save`` and ``load`` see every update. It is built at the start of ``learn()`` and rebuilt after a
+  load (``optimizer.load_state_dict`` replaces the trace tensors).
+- Observations are float32 arrays of shape ``(1, *obs_shape)`` as returned by the VecEnv.
+- A learner is deterministic: random draws are made by the algorithm and passed in, so two backends
+  fed the same draws choose the same actions.
+- ``reset=True`` zeros the traces *after* the update of that step (episode end).
+- An implementation may reuse the forward pass of an earlier call on the *same array object* as long
+  as no update happened in between (the algorithms never modify observation arrays in place).
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import ClassVar, NamedTuple
+
+import numpy as np
+
+
+class ACUpdateInfo(NamedTuple):
+    """What one actor-critic update reports (for logging and divergence checks)."""
+
+    #: TD error δ = R + γ v̂(S′) − v̂(S)
+    delta: float
+    #: entropy H(π(·|S)) of the policy at S before the update
+    entropy: float
+    #: ObGD's α_eff / α for the actor (1.0 = not scaled down)
+    actor_scale: float
+    #: ObGD's α_eff / α for the critic
+    critic_scale: float
+    #: ‖z_θ‖₁ + ‖z_w‖₁ after accumulating this step's gradients (non-finite = divergence)
+    trace_norm: float
+
+
+class ValueUpdateInfo(NamedTuple):
+    """What one value-network (Q / SARSA / TD) update reports."""
+
+    #: error δ = target − q̂(S, index)
+    delta: float
+    #: ObGD's α_eff / α (1.0 = not scaled down)
+    scale: float
+    #: ‖z‖₁ after accumulating this step's gradient (non-finite = divergence)
+    trace_norm: float
+
+
+class ACLearner(ABC):
+    """
+    Per-step math of Stream AC(λ) (Algorithm 7) for one policy (actor π_θ and critic v̂_w).
+
+    Action sampling from standard draws: for a Gaussian policy ``A = μ(S) + σ(S)·ε`` with
+    ``ε ~ N(0, I)`` of shape ``(action_dim,)``; for a softmax policy ``A`` is the smallest index ``a``
+    with ``u < Σ_{b≤a} π(b|S)`` for one ``u ~ U[0, 1)`` (shape ``(1,)``), clipped to ``n − 1``.
+    """
+
+    #: short name of the implementation, logged at the start of training
+    backend: ClassVar[str]
+
+    @abstractmethod
+    def act(self, obs: np.ndarray, noise: np.ndarray) -> np.ndarray:
+        """
+        Sample ``A ~ π(·|S)`` (unclipped) from the standard draws ``noise``.
+
+        :return: the action, float32 of shape ``(action_dim,)`` (Gaussian) or int64 of shape ``()``
+        """
+
+    @abstractmethod
+    def update(
+        self, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray, terminated: bool, reset: bool
+    ) -> ACUpdateInfo:
+        """
+        One Stream AC(λ) step: ``δ = R + γ v̂(S′) − v̂(S)`` (``v̂(S′) = 0`` if ``terminated``),
+        ``z_w ← γλ z_w + ∇v̂(S)``, ``z_θ ← γλ z_θ + ∇(log π(A|S) + τ sign(δ) H(π(·|S)))``, then ObGD on
+        both networks with the same δ; traces zeroed afterwards if ``reset``.
+
+        Must not change any parameter or trace when δ or a trace norm is not finite (the caller raises).
+        """
+
+
+class ValueLearner(ABC):
+    """
+    Per-step math of the value-based stream-x algorithms (Q(λ), SARSA(λ), TD(λ)) for one network
+    ``q̂(S, ·)`` with ``n`` outputs (``n = 1`` for a state-value function).
+    """
+
+    backend: ClassVar[str]
+
+    @abstractmethod
+    def values(self, obs: np.ndarray) -> np.ndarray:
+        """``q̂(S, ·)`` with the current weights, float array of shape ``(n,)``."""
+
+    @abstractmethod
+    def update(self, obs: np.ndarray, index: int, target: float, cut_trace: bool, reset: bool) -> ValueUpdateInfo:
+        """
+        ``δ = target − q̂(S, index)``; if ``cut_trace`` the trace is zeroed first (Watkins' cut after a
+        non-greedy action); ``z ← γλ z + ∇q̂(S, index)``; ObGD step; trace zeroed afterwards if ``reset``.
+
+        Must not change any parameter or trace when δ or the trace norm is not finite (the caller raises).
+        """

@@ -1,0 +1,284 @@
+"""Stream AC(λ): the streaming actor-critic of the stream-x paper (Algorithm 7, appendix E)."""
+
+from __future__ import annotations
+
+import math
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+import torch
+from gymnasium import spaces
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+
+from sb3_stream.common.base import StreamAlgorithm, is_finite, sign
+from sb3_stream.common.learner import ACLearner, ACUpdateInfo
+from sb3_stream.common.optim import get_stream_optimizer_class
+from sb3_stream.stream_ac.policies import CnnPolicy, MlpPolicy, StreamACPolicy
+
+SelfStreamAC = TypeVar("SelfStreamAC", bound="StreamAC")
+
+
+class AutogradACLearner(ACLearner):
+    """
+    The reference Stream AC(λ) update with PyTorch autograd; works for any ``StreamACPolicy``
+    (any features extractor, activation or architecture).
+
+    :param policy: the actor-critic policy; its ``optimizer`` is the stream optimizer (group 0 actor,
+        group 1 critic)
+    :param gamma: discount factor γ
+    :param entropy_coef: entropy coefficient τ
+    """
+
+    backend: ClassVar[str] = "autograd"
+
+    def __init__(self, policy: StreamACPolicy, gamma: float, entropy_coef: float) -> None:
+        self.policy = policy
+        self.optimizer = policy.optimizer
+        self.gamma = gamma
+        self.entropy_coef = entropy_coef
+        self.continuous = isinstance(policy.action_space, spaces.Box)
+        self.device = policy.device
+
+    def _tensor(self, obs: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(obs, device=self.device)
+
+    def act(self, obs: np.ndarray, noise: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            dist = self.policy.get_distribution(self._tensor(obs)).distribution
+            if self.continuous:
+                action = dist.mean[0] + dist.stddev[0] * torch.as_tensor(noise, dtype=dist.mean.dtype)
+                return action.cpu().numpy()
+            cdf = dist.probs[0].cumsum(0)
+            index = int(torch.searchsorted(cdf, torch.tensor([float(noise[0])], dtype=cdf.dtype), right=True))
+            return np.array(min(index, cdf.numel() - 1), dtype=np.int64)
+
+    def update(
+        self, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray, terminated: bool, reset: bool
+    ) -> ACUpdateInfo:
+        policy, S = self.policy, self._tensor(obs)
+        with torch.no_grad():
+            v_next = 0.0 if terminated else float(policy.predict_values(self._tensor(next_obs)))
+        v = policy.predict_values(S).sum()  # v̂(S, w)
+        delta = reward + self.gamma * v_next - float(v.detach())  # δ = R + γ v̂(S′) − v̂(S)
+        dist = policy.get_distribution(S)
+        A = torch.as_tensor(action, device=self.device)[None]
+        log_prob = dist.log_prob(A).sum()  # log π(A|S, θ)
+        entropy = dist.entropy().sum()  # H(π(·|S, θ))
+        # One backward: the actor and critic share no parameters, so p.grad holds ∇_w v̂(S) for the
+        # critic and ∇_θ(log π(A|S) + τ sign(δ) H) for the actor.
+        self.optimizer.zero_grad(set_to_none=True)
+        (v + log_prob + self.entropy_coef * sign(delta) * entropy).backward()
+        if not math.isfinite(delta):
+            return ACUpdateInfo(delta, float(entropy), math.nan, math.nan, math.nan)
+        # z ← γλz + ∇…; w ← w + α_eff δ z (ObGD with κ_π for θ, κ_v for w); z ← 0 at episode end
+        self.optimizer.step(delta, reset=reset)  # type: ignore[call-arg]
+        scales = self.optimizer.last_step_scale  # type: ignore[attr-defined]
+        norms = self.optimizer.last_trace_norm  # type: ignore[attr-defined]
+        return ACUpdateInfo(delta, float(entropy), scales[0], scales[1], norms[0] + norms[1])
+
+
+class StreamAC(StreamAlgorithm):
+    """
+    Stream AC(λ) (Elsayed et al., "Streaming Deep Reinforcement Learning Finally Works", Alg. 7):
+    actor-critic with eligibility traces learning from one transition at a time. Per step:
+
+    ``δ = R + γ v̂(S′) − v̂(S)`` (``v̂(S′) = 0`` when S′ is terminal; bootstrapped on time-limit
+    truncation from the terminal observation);
+    ``z_w ← γλ z_w + ∇v̂(S)``; ``z_θ ← γλ z_θ + ∇(log π(A|S) + τ sign(δ) H(π(·|S)))``;
+    ObGD on θ (κ = ``actor_kappa``) and on w (κ = ``critic_kappa``) with the same δ; both traces are
+    zeroed after the update of an episode's last step.
+
+    Defaults are the paper's agent: 128×128 LayerNorm networks, SparseInit 90%, α = 1, γ = 0.99,
+    λ = 0.8, κ_π = 3, κ_v = 2, τ = 0.01, Welford observation normalization, reward scaling and the
+    time feature (for time-limited environments).
+
+    :param policy: the policy model (``"MlpPolicy"``, ``"CnnPolicy"`` or a ``StreamACPolicy`` class)
+    :param env: the environment (one env; a Gymnasium env, a VecEnv with one env or an id)
+    :param learning_rate: step size α of both networks (constant or schedule)
+    :param gamma: discount factor γ
+    :param lamda: eligibility-trace decay λ
+    :param entropy_coef: entropy coefficient τ of the term ``τ sign(δ) H`` (appendix E)
+    :param actor_kappa: κ of the policy's overshooting bound
+    :param critic_kappa: κ of the value network's overshooting bound
+    :param optimizer: ``"ObGD"``, ``"AdaptiveObGD"``, ``"Adam"`` / ``"SGD"`` (classic ablations) or a class
+    :param optimizer_kwargs: extra optimizer arguments
+    :param layer_norm: LayerNorm before every hidden LeakyReLU
+    :param sparse_init: SparseInit instead of dense LeCun initialization
+    :param normalize_observations: Welford observation normalization
+    :param scale_rewards: reward scaling
+    :param time_feature: append the time feature (``True`` / ``False`` / ``"auto"``)
+    :param backend: update backend, ``"auto"``, ``"fused"`` or ``"autograd"``
+    :param num_threads: torch threads during learning
+    :param stats_window_size: episodes averaged in the rollout logs
+    :param tensorboard_log: TensorBoard log directory (None: no TensorBoard)
+    :param policy_kwargs: extra policy arguments (``net_arch``, ``activation_fn``, ``sparsity``,
+        ``features_extractor_class``, ...)
+    :param verbose: 0 no output, 1 info, 2 debug
+    :param seed: random seed
+    :param device: torch device (``"cpu"`` recommended)
+    :param _init_setup_model: build the networks at creation
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
+        "MlpPolicy": MlpPolicy,
+        "CnnPolicy": CnnPolicy,
+    }
+    policy: StreamACPolicy
+
+    def __init__(
+        self,
+        policy: str | type[StreamACPolicy],
+        env: GymEnv | str | None,
+        learning_rate: float | Schedule = 1.0,
+        gamma: float = 0.99,
+        lamda: float = 0.8,
+        entropy_coef: float = 0.01,
+        actor_kappa: float = 3.0,
+        critic_kappa: float = 2.0,
+        optimizer: str | type[torch.optim.Optimizer] = "ObGD",
+        optimizer_kwargs: dict[str, Any] | None = None,
+        layer_norm: bool = True,
+        sparse_init: bool = True,
+        normalize_observations: bool = True,
+        scale_rewards: bool = True,
+        time_feature: bool | str = "auto",
+        backend: str = "auto",
+        num_threads: int | None = 1,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: torch.device | str = "cpu",
+        _init_setup_model: bool = True,
+    ) -> None:
+        if not (entropy_coef >= 0.0 and math.isfinite(entropy_coef)):
+            raise ValueError(f"Invalid entropy_coef={entropy_coef!r}: expected a finite number >= 0")
+        self.entropy_coef = entropy_coef
+        self.actor_kappa = actor_kappa
+        self.critic_kappa = critic_kappa
+        super().__init__(
+            policy,
+            env,
+            learning_rate=learning_rate,
+            gamma=gamma,
+            lamda=lamda,
+            optimizer=optimizer,
+            optimizer_kwargs=optimizer_kwargs,
+            layer_norm=layer_norm,
+            sparse_init=sparse_init,
+            normalize_observations=normalize_observations,
+            scale_rewards=scale_rewards,
+            time_feature=time_feature,
+            backend=backend,
+            num_threads=num_threads,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            policy_kwargs=policy_kwargs,
+            verbose=verbose,
+            seed=seed,
+            device=device,
+            _init_setup_model=False,
+        )
+        if _init_setup_model:
+            self._setup_model()
+
+    def _setup_model(self) -> None:
+        self._setup_stream_model()
+        optimizer_class = get_stream_optimizer_class(self.optimizer)
+        policy_kwargs = {
+            "layer_norm": self.layer_norm,
+            "sparse_init": self.sparse_init,
+            "actor_kappa": self.actor_kappa,
+            "critic_kappa": self.critic_kappa,
+            **self.policy_kwargs,
+            "optimizer_class": optimizer_class,
+            "optimizer_kwargs": {"gamma": self.gamma, "lamda": self.lamda, **self.optimizer_kwargs},
+        }
+        self.policy = self.policy_class(self.observation_space, self.action_space, self.lr_schedule, **policy_kwargs)
+        self.policy = self.policy.to(self.device)
+        if not isinstance(self.policy, StreamACPolicy):
+            raise TypeError(f"StreamAC needs a StreamACPolicy subclass, got {type(self.policy).__name__}")
+        self._continuous = isinstance(self.action_space, spaces.Box)
+        if self._continuous:
+            assert isinstance(self.action_space, spaces.Box)
+            self._action_dim = int(np.prod(self.action_space.shape))
+            self._action_low = self.action_space.low.astype(np.float32)
+            self._action_high = self.action_space.high.astype(np.float32)
+
+    def _make_learner(self, backend: str) -> tuple[ACLearner, str]:
+        if backend != "autograd":
+            try:
+                from sb3_stream.fused.learners import make_fused_ac_learner
+            except ImportError as err:
+                learner, reason = None, f"fused backend not importable: {err}"
+            else:
+                learner, reason = make_fused_ac_learner(self.policy, self.policy.optimizer, self.gamma, self.entropy_coef)
+            if learner is not None:
+                return learner, reason
+            if backend == "fused":
+                raise ValueError(f"backend='fused' was requested but the fused backend cannot run this model: {reason}")
+            return AutogradACLearner(self.policy, self.gamma, self.entropy_coef), f"autograd ({reason})"
+        return AutogradACLearner(self.policy, self.gamma, self.entropy_coef), "requested"
+
+    def _reset_traces(self) -> None:
+        self.policy.optimizer.reset_traces()  # type: ignore[attr-defined]
+
+    def _stream_step(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        # A ~ π(·|S, θ): the learner maps standard draws to an (unclipped) action
+        if self._continuous:
+            action = self.learner.act(obs, self.rng.standard_normal(self._action_dim).astype(np.float32))
+            env_action = np.clip(action, self._action_low, self._action_high)[None]
+            return action, env_action
+        action = self.learner.act(obs, self.rng.random(1))
+        return action, action[None]
+
+    def _stream_update(
+        self,
+        obs: np.ndarray,
+        action: np.ndarray,
+        reward: float,
+        next_obs: np.ndarray,
+        terminated: bool,
+        done: bool,
+        new_obs: np.ndarray,
+    ) -> None:
+        info = self.learner.update(obs, action, reward, next_obs, terminated, reset=done)
+        if not is_finite(info.delta, info.trace_norm):
+            self._raise_divergence(info.delta, info.trace_norm)
+        self._n_updates += 1
+        self._step_stats.add(
+            abs_td_error=abs(info.delta),
+            entropy=info.entropy,
+            actor_scaled_fraction=float(info.actor_scale < 1.0),
+            actor_step_scale=info.actor_scale,
+            critic_scaled_fraction=float(info.critic_scale < 1.0),
+            critic_step_scale=info.critic_scale,
+        )
+
+    def _record_step_statistics(self) -> None:
+        means = self._step_stats.means()
+        if self._continuous and "entropy" in means:
+            # H = Σ_i (½ + ½ log 2π + log σ_i): the geometric mean of σ follows from the mean entropy
+            log_std = means["entropy"] / self._action_dim - 0.5 * (1.0 + math.log(2.0 * math.pi))
+            self.logger.record("train/std", math.exp(log_std))
+        super()._record_step_statistics()
+
+    def learn(
+        self: SelfStreamAC,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int | None = 10,
+        tb_log_name: str = "StreamAC",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfStreamAC:
+        return super().learn(
+            total_timesteps=total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=tb_log_name,
+            reset_num_timesteps=reset_num_timesteps,
+            progress_bar=progress_bar,
+        )
