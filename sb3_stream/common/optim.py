@@ -110,6 +110,7 @@ class ObGD(Optimizer):
             self.last_step_scale[i] = scale
             self.last_trace_norm[i] = z_norm
             if not math.isfinite(bound):
+                self.last_step_scale[i] = math.nan
                 continue  # diverged: leave the weights as they are, the caller reports the error
             torch._foreach_add_(params, traces, alpha=alpha * scale * delta)
             if reset:
@@ -209,6 +210,7 @@ class AdaptiveObGD(Optimizer):
             self.last_step_scale[i] = scale
             self.last_trace_norm[i] = u_norm
             if not math.isfinite(bound):
+                self.last_step_scale[i] = math.nan
                 continue  # diverged: leave the weights as they are, the caller reports the error
             torch._foreach_add_(params, directions, alpha=alpha * scale * delta)
             if reset:
@@ -254,27 +256,29 @@ class _EligibilityTraceMixin:
         :param reset: zero the traces after the update
         """
         delta = float(delta)
-        traces = []
+        traces: list[tuple[Tensor, Tensor]] = []
         with torch.no_grad():
             for i, group in enumerate(self.param_groups):
                 decay = group["gamma"] * group["lamda"]
                 norm = 0.0
                 for p in group["params"]:
-                    state = self.state[p]
-                    if TRACE_KEY not in state:
-                        state[TRACE_KEY] = torch.zeros_like(p, memory_format=torch.preserve_format)
-                    z = state[TRACE_KEY]
+                    z = self.state[p].get(TRACE_KEY)
+                    if z is None:
+                        z = torch.zeros_like(p, memory_format=torch.preserve_format)
                     z.mul_(decay)
                     if p.grad is not None:
                         z.add_(p.grad)
                     norm += float(z.abs().sum())
                     p.grad = z * (-delta)
-                    traces.append(z)
+                    traces.append((p, z))
                 self.last_trace_norm[i] = norm
-        super().step()  # type: ignore[misc]
-        if reset:
-            with torch.no_grad():
-                torch._foreach_zero_(traces)
+        if not (math.isfinite(delta) and all(math.isfinite(n) for n in self.last_trace_norm)):
+            self.last_step_scale = [math.nan] * len(self.param_groups)
+        else:
+            super().step()  # type: ignore[misc]
+        # store the traces after the inner step: torch optimizers initialize their state when it is empty
+        for p, z in traces:
+            self.state[p][TRACE_KEY] = z.zero_() if reset else z
 
     @torch.no_grad()
     def reset_traces(self) -> None:

@@ -1,0 +1,195 @@
+"""ObGD and Adaptive ObGD against a direct transcription of the paper's Algorithms 3 and 9."""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from sb3_stream.common.optim import TRACE_KEY, AdaptiveObGD, ObGD, TraceAdam, TraceSGD, get_stream_optimizer_class
+
+
+def _params(seed: int, shapes=((5, 3), (5,), (2, 5))) -> list[torch.nn.Parameter]:
+    g = torch.Generator().manual_seed(seed)
+    return [torch.nn.Parameter(torch.randn(*s, generator=g)) for s in shapes]
+
+
+def _grads(seed: int, params, scale: float) -> list[torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    return [scale * torch.randn(p.shape, generator=g) for p in params]
+
+
+def obgd_reference(w: np.ndarray, z: np.ndarray, grad: np.ndarray, delta: float, alpha, gamma, lamda, kappa):
+    """Algorithm 3 on flat float64 vectors: returns new w, new z (before any reset), scale."""
+    z = gamma * lamda * z + grad
+    delta_bar = max(abs(delta), 1.0)
+    M = alpha * kappa * delta_bar * np.abs(z).sum()
+    alpha_eff = min(alpha / M, alpha)
+    return w + alpha_eff * delta * z, z, alpha_eff / alpha
+
+
+def adaptive_obgd_reference(w, z, v, grad, delta, alpha, gamma, lamda, kappa, beta, eps):
+    """Algorithm 9 on flat float64 vectors."""
+    z = gamma * lamda * z + grad
+    v = beta * v + (1 - beta) * (delta * z) ** 2
+    delta_bar = max(abs(delta), 1.0)
+    u = z / np.sqrt(v + eps)
+    M = alpha * kappa * delta_bar * np.abs(u).sum()
+    alpha_eff = min(alpha / M, alpha)
+    return w + alpha_eff * delta * u, z, v, alpha_eff / alpha
+
+
+def _flat(tensors) -> np.ndarray:
+    return np.concatenate([t.detach().double().numpy().ravel() for t in tensors])
+
+
+@pytest.mark.parametrize("grad_scale,delta", [(1.0, 2.5), (1e-4, 0.3), (1e-4, -0.7), (3.0, -40.0)])
+def test_obgd_matches_transcription(grad_scale: float, delta: float) -> None:
+    params = _params(0)
+    opt = ObGD(params, lr=0.7, gamma=0.9, lamda=0.5, kappa=2.0)
+    w, z = _flat(params), np.zeros_like(_flat(params))
+    scales = []
+    for step in range(6):
+        grads = _grads(step + 1, params, grad_scale)
+        for p, g in zip(params, grads):
+            p.grad = g.clone()
+        opt.step(delta * (1 + 0.1 * step))
+        w, z, scale = obgd_reference(w, z, _flat(grads), delta * (1 + 0.1 * step), 0.7, 0.9, 0.5, 2.0)
+        scales.append(scale)
+        assert opt.last_step_scale[0] == pytest.approx(scale, rel=1e-5)
+        np.testing.assert_allclose(_flat(params), w, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(_flat([opt.state[p][TRACE_KEY] for p in params]), z, rtol=1e-5, atol=1e-7)
+    if grad_scale >= 1.0:
+        assert all(s < 1.0 for s in scales), "large traces must take the clipped branch"
+    else:
+        assert all(s == 1.0 for s in scales), "tiny traces must take the unclipped branch"
+
+
+def test_obgd_groups_have_their_own_bound_and_kappa() -> None:
+    actor, critic = _params(1), _params(2, shapes=((4, 4), (4,)))
+    opt = ObGD([{"params": actor, "kappa": 3.0}, {"params": critic, "kappa": 2.0}], lr=1.0, gamma=0.99, lamda=0.8)
+    wa, wc = _flat(actor), _flat(critic)
+    ga, gc = _grads(3, actor, 0.5), _grads(4, critic, 0.5)
+    for p, g in zip(actor + critic, ga + gc):
+        p.grad = g.clone()
+    opt.step(1.7)
+    ref_a, _, sa = obgd_reference(wa, 0 * wa, _flat(ga), 1.7, 1.0, 0.99, 0.8, 3.0)
+    ref_c, _, sc = obgd_reference(wc, 0 * wc, _flat(gc), 1.7, 1.0, 0.99, 0.8, 2.0)
+    np.testing.assert_allclose(_flat(actor), ref_a, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(_flat(critic), ref_c, rtol=1e-5, atol=1e-6)
+    assert opt.last_step_scale == pytest.approx([sa, sc], rel=1e-5)
+
+
+def test_trace_decay_and_reset_after_update() -> None:
+    p = torch.nn.Parameter(torch.zeros(3))
+    opt = ObGD([p], lr=1e-3, gamma=0.5, lamda=0.5, kappa=1.0)
+    p.grad = torch.ones(3)
+    opt.step(0.0)
+    p.grad = None  # no gradient: the trace only decays
+    opt.step(0.0)
+    np.testing.assert_allclose(opt.state[p][TRACE_KEY].numpy(), 0.25 * np.ones(3))
+    before = p.detach().clone()
+    p.grad = torch.ones(3)
+    opt.step(1.0, reset=True)
+    # the update used z = 0.25·0.25 + 1, then the trace was zeroed
+    np.testing.assert_allclose((p.detach() - before).numpy(), 1e-3 * 1.0625 * np.ones(3), rtol=1e-6)
+    assert float(opt.state[p][TRACE_KEY].abs().sum()) == 0.0
+
+
+def test_state_dict_round_trip_carries_traces() -> None:
+    params = _params(5)
+    opt = ObGD(params, lr=1.0)
+    for p, g in zip(params, _grads(6, params, 0.3)):
+        p.grad = g
+    opt.step(0.5)
+    saved = copy.deepcopy(opt.state_dict())  # as after a round trip through a file
+    params2 = [torch.nn.Parameter(p.detach().clone()) for p in params]
+    opt2 = ObGD(params2, lr=1.0)
+    opt2.load_state_dict(saved)
+    for p, p2 in zip(params, params2):
+        torch.testing.assert_close(opt.state[p][TRACE_KEY], opt2.state[p2][TRACE_KEY])
+    grads = _grads(7, params, 0.3)
+    for p, p2, g in zip(params, params2, grads):
+        p.grad, p2.grad = g.clone(), g.clone()
+    opt.step(-1.2)
+    opt2.step(-1.2)
+    for p, p2 in zip(params, params2):
+        torch.testing.assert_close(p, p2)
+
+
+@pytest.mark.parametrize("grad_scale", [1.0, 1e-3])
+def test_adaptive_obgd_matches_transcription(grad_scale: float) -> None:
+    params = _params(8)
+    opt = AdaptiveObGD(params, lr=0.5, gamma=0.95, lamda=0.7, kappa=2.0, beta2=0.99, eps=1e-8)
+    w = _flat(params)
+    z, v = np.zeros_like(w), np.zeros_like(w)
+    scales = []
+    for step in range(5):
+        grads = _grads(10 + step, params, grad_scale)
+        delta = [0.4, -2.0, 1e-3, 5.0, -0.2][step]
+        for p, g in zip(params, grads):
+            p.grad = g.clone()
+        opt.step(delta)
+        w, z, v, scale = adaptive_obgd_reference(w, z, v, _flat(grads), delta, 0.5, 0.95, 0.7, 2.0, 0.99, 1e-8)
+        scales.append(scale)
+        np.testing.assert_allclose(_flat(params), w, rtol=2e-4, atol=1e-5)
+        assert opt.last_step_scale[0] == pytest.approx(scale, rel=1e-4)
+    assert any(s < 1.0 for s in scales)
+    state = opt.state_dict()
+    assert all("second_moment" in s and TRACE_KEY in s for s in state["state"].values())
+
+
+def test_adaptive_obgd_unclipped_branch() -> None:
+    """With a tiny step size the bound M stays below 1: the plain RMSProp-normalized step is taken."""
+    p = torch.nn.Parameter(torch.zeros(4))
+    opt = AdaptiveObGD([p], lr=1e-4, gamma=0.0, lamda=0.0, kappa=2.0, beta2=0.5, eps=1e-8)
+    p.grad = torch.tensor([1.0, -2.0, 0.5, 0.0])
+    opt.step(0.5)
+    assert opt.last_step_scale[0] == 1.0
+    z = np.array([1.0, -2.0, 0.5, 0.0])
+    v = 0.5 * (0.5 * z) ** 2
+    np.testing.assert_allclose(p.detach().numpy(), 1e-4 * 0.5 * z / np.sqrt(v + 1e-8), rtol=1e-5)
+
+
+def test_nonfinite_delta_leaves_weights_untouched() -> None:
+    params = _params(9)
+    opt = ObGD(params)
+    before = _flat(params)
+    for p, g in zip(params, _grads(1, params, 1.0)):
+        p.grad = g
+    opt.step(math.nan)
+    np.testing.assert_array_equal(_flat(params), before)
+    assert math.isnan(opt.last_step_scale[0])
+
+
+@pytest.mark.parametrize("kwargs", [{"lr": -1.0}, {"lr": math.inf}, {"gamma": 1.5}, {"lamda": -0.1}, {"kappa": 0.0}])
+def test_bad_hyperparameters_raise(kwargs) -> None:
+    with pytest.raises(ValueError, match="Invalid"):
+        ObGD(_params(0), **kwargs)
+
+
+def test_trace_adam_and_sgd_follow_delta_z() -> None:
+    p = torch.nn.Parameter(torch.zeros(2))
+    sgd = TraceSGD([p], lr=0.1, gamma=0.0, lamda=0.0)
+    p.grad = torch.tensor([1.0, -1.0])
+    sgd.step(2.0)
+    np.testing.assert_allclose(p.detach().numpy(), [0.2, -0.2], rtol=1e-6)  # w + α δ z
+    q = torch.nn.Parameter(torch.zeros(2))
+    adam = TraceAdam([q], lr=0.01)
+    assert isinstance(adam, torch.optim.Adam)
+    q.grad = torch.tensor([1.0, -1.0])
+    adam.step(1.0)
+    assert np.all(np.sign(q.detach().numpy()) == [1.0, -1.0])
+    assert "exp_avg" in adam.state[q] and TRACE_KEY in adam.state[q]
+
+
+def test_optimizer_names() -> None:
+    assert get_stream_optimizer_class("ObGD") is ObGD
+    assert get_stream_optimizer_class("AdaptiveObGD") is AdaptiveObGD
+    with pytest.raises(ValueError, match="Unknown optimizer"):
+        get_stream_optimizer_class("RMSprop")
+    with pytest.raises(TypeError, match="reset_traces"):
+        get_stream_optimizer_class(torch.optim.SGD)
