@@ -389,14 +389,15 @@ class StreamAlgorithm(BaseAlgorithm):
             if not self._constant_lr:
                 self._update_learning_rate(self.policy.optimizer)
 
-            callback.update_locals(locals())
-            if not callback.on_step():
-                break
             self._update_info_buffer(infos, dones)
             if done:
                 self._episode_num += 1
-                if log_interval is not None and self._episode_num % log_interval == 0:
-                    self.dump_logs()
+
+            callback.update_locals(locals())
+            if not callback.on_step():
+                break
+            if done and log_interval is not None and self._episode_num % log_interval == 0:
+                self.dump_logs()
 
         callback.on_rollout_end()
         callback.on_training_end()

@@ -65,17 +65,18 @@ class AutogradACLearner(ACLearner):
         A = torch.as_tensor(action, device=self.device)[None]
         log_prob = dist.log_prob(A).sum()  # log π(A|S, θ)
         entropy = dist.entropy().sum()  # H(π(·|S, θ))
+        entropy_value = float(entropy.detach())
         # One backward: the actor and critic share no parameters, so p.grad holds ∇_w v̂(S) for the
         # critic and ∇_θ(log π(A|S) + τ sign(δ) H) for the actor.
         self.optimizer.zero_grad(set_to_none=True)
         (v + log_prob + self.entropy_coef * sign(delta) * entropy).backward()
         if not math.isfinite(delta):
-            return ACUpdateInfo(delta, float(entropy), math.nan, math.nan, math.nan)
+            return ACUpdateInfo(delta, entropy_value, math.nan, math.nan, math.nan)
         # z ← γλz + ∇…; w ← w + α_eff δ z (ObGD with κ_π for θ, κ_v for w); z ← 0 at episode end
         self.optimizer.step(delta, reset=reset)  # type: ignore[call-arg]
         scales = self.optimizer.last_step_scale  # type: ignore[attr-defined]
         norms = self.optimizer.last_trace_norm  # type: ignore[attr-defined]
-        return ACUpdateInfo(delta, float(entropy), scales[0], scales[1], norms[0] + norms[1])
+        return ACUpdateInfo(delta, entropy_value, scales[0], scales[1], norms[0] + norms[1])
 
 
 class StreamAC(StreamAlgorithm):

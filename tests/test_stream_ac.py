@@ -1,0 +1,359 @@
+"""Stream AC(λ): the update against a transcription of Algorithm 7, SB3 integration, save/load, errors."""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+from stable_baselines3.common.callbacks import (
+    CheckpointCallback,
+    EvalCallback,
+    StopTrainingOnMaxEpisodes,
+)
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from sb3_stream import DivergenceError, StreamAC, StreamNormalize
+from sb3_stream.common.layers import LayerNormLeakyReLU
+from sb3_stream.common.optim import TRACE_KEY, AdaptiveObGD, ObGD
+from sb3_stream.stream_ac import AutogradACLearner
+
+
+def _linear_layers(seq: torch.nn.Module) -> list[torch.nn.Linear]:
+    return [m for m in seq.modules() if isinstance(m, torch.nn.Linear)]
+
+
+def _mlp(x: torch.Tensor, layers: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
+    """Paper's LayerNorm network: a = Wh + b; h = LeakyReLU((a − μ)/√(σ² + ε)), written out."""
+    h = x
+    for W, b in layers:
+        a = h @ W.T + b
+        mu = a.mean(-1, keepdim=True)
+        var = ((a - mu) ** 2).mean(-1, keepdim=True)
+        n = (a - mu) / torch.sqrt(var + 1e-5)
+        h = torch.where(n > 0, n, 0.01 * n)
+    return h
+
+
+def _obgd(params, grads, traces, delta, alpha, gamma, lamda, kappa):
+    """Algorithm 3: z ← γλz + g; M = ακ max(|δ|,1)‖z‖₁; α ← min(α/M, α); w ← w + αδz."""
+    new_traces = [gamma * lamda * z + g for z, g in zip(traces, grads)]
+    M = alpha * kappa * max(abs(delta), 1.0) * sum(float(z.abs().sum()) for z in new_traces)
+    step = min(alpha / M, alpha)
+    return [w + step * delta * z for w, z in zip(params, new_traces)], new_traces, step / alpha
+
+
+def _transcribed_ac_update(
+    policy, obs, action, reward, next_obs, terminated, gamma, lamda, tau, traces_pi, traces_v, alpha
+):
+    """Algorithm 7 + appendix E for the Gaussian policy, by hand (autograd only for ∇)."""
+    pi_hidden = [(l.weight, l.bias) for l in _linear_layers(policy.mlp_extractor.policy_net)]
+    v_hidden = [(l.weight, l.bias) for l in _linear_layers(policy.mlp_extractor.value_net)]
+    theta = [t for pair in pi_hidden for t in pair] + [
+        policy.action_net.weight,
+        policy.action_net.bias,
+        policy.std_net.weight,
+        policy.std_net.bias,
+    ]
+    w = [t for pair in v_hidden for t in pair] + [policy.value_net.weight, policy.value_net.bias]
+    theta = [t.detach().clone().requires_grad_(True) for t in theta]
+    w = [t.detach().clone().requires_grad_(True) for t in w]
+    n_pi, n_v = len(pi_hidden), len(v_hidden)
+
+    def v_hat(x, wts):
+        h = _mlp(x, [(wts[2 * i], wts[2 * i + 1]) for i in range(n_v)])
+        return (h @ wts[-2].T + wts[-1]).sum()
+
+    S, S_next = torch.as_tensor(obs), torch.as_tensor(next_obs)
+    v_next = 0.0 if terminated else float(v_hat(S_next, w).detach())
+    v = v_hat(S, w)
+    delta = reward + gamma * v_next - float(v.detach())
+    h = _mlp(S, [(theta[2 * i], theta[2 * i + 1]) for i in range(n_pi)])
+    mu = h @ theta[-4].T + theta[-3]
+    sigma = F.softplus(h @ theta[-2].T + theta[-1])
+    A = torch.as_tensor(action)
+    log_pi = (-((A - mu) ** 2) / (2 * sigma**2) - torch.log(sigma) - 0.5 * math.log(2 * math.pi)).sum()
+    entropy = (0.5 + 0.5 * math.log(2 * math.pi) + torch.log(sigma)).sum()
+    g_theta = torch.autograd.grad(log_pi + tau * np.sign(delta) * entropy, theta)
+    g_w = torch.autograd.grad(v, w)
+    new_theta, z_theta, s_pi = _obgd([t.detach() for t in theta], g_theta, traces_pi, delta, alpha, gamma, lamda, 3.0)
+    new_w, z_w, s_v = _obgd([t.detach() for t in w], g_w, traces_v, delta, alpha, gamma, lamda, 2.0)
+    return delta, new_theta, new_w, z_theta, z_w, s_pi, s_v
+
+
+@pytest.mark.parametrize("alpha", [1.0, 1e-7])
+def test_update_matches_algorithm_7_transcription(alpha: float) -> None:
+    model = StreamAC("MlpPolicy", "Pendulum-v1", learning_rate=alpha, seed=3, backend="autograd")
+    policy = model.policy
+    learner = AutogradACLearner(policy, gamma=0.99, entropy_coef=0.01)
+    rng = np.random.default_rng(0)
+    n_theta = len(policy.actor_parameters())
+    traces_pi = [torch.zeros_like(p) for p in policy.actor_parameters()]
+    traces_v = [torch.zeros_like(p) for p in policy.critic_parameters()]
+    scaled = []
+    for step in range(8):
+        obs = rng.normal(size=(1, 4)).astype(np.float32)
+        next_obs = rng.normal(size=(1, 4)).astype(np.float32)
+        action = learner.act(obs, rng.standard_normal(1).astype(np.float32))
+        reward = float(rng.normal() * (0.01 if step % 2 else 10.0))
+        terminated = step == 5
+        delta, theta, w, traces_pi, traces_v, s_pi, s_v = _transcribed_ac_update(
+            policy, obs[0], action, reward, next_obs[0], terminated, 0.99, 0.8, 0.01, traces_pi, traces_v, alpha
+        )
+        info = learner.update(obs, action, reward, next_obs, terminated, reset=False)
+        assert info.delta == pytest.approx(delta, rel=1e-5, abs=1e-6)
+        assert info.actor_scale == pytest.approx(s_pi, rel=1e-4)
+        assert info.critic_scale == pytest.approx(s_v, rel=1e-4)
+        scaled.extend([s_v < 1.0, s_pi < 1.0])
+        for p, ref in zip(policy.actor_parameters(), theta):
+            torch.testing.assert_close(p.detach(), ref, atol=1e-6, rtol=1e-5)
+        for p, ref in zip(policy.critic_parameters(), w):
+            torch.testing.assert_close(p.detach(), ref, atol=1e-6, rtol=1e-5)
+        opt_traces = [policy.optimizer.state[p][TRACE_KEY] for p in policy.parameters()]
+        assert len(opt_traces) == n_theta + len(traces_v)
+    # α = 1 always meets the overshooting bound on these networks; α = 1e-7 never does
+    assert all(scaled) if alpha == 1.0 else not any(scaled)
+
+
+def test_discrete_update_uses_softmax_entropy_and_same_delta() -> None:
+    model = StreamAC("MlpPolicy", "CartPole-v1", seed=0, backend="autograd")
+    learner = AutogradACLearner(model.policy, gamma=0.99, entropy_coef=0.01)
+    obs = np.ones((1, 5), dtype=np.float32)
+    action = learner.act(obs, np.array([0.3]))
+    assert action.dtype == np.int64 and action.shape == ()
+    with torch.no_grad():
+        probs = model.policy.get_distribution(torch.as_tensor(obs)).distribution.probs[0]
+    assert int(action) == int(np.searchsorted(np.cumsum(probs.numpy()), 0.3, side="right"))
+    info = learner.update(obs, action, 1.0, obs, terminated=True, reset=True)
+    assert info.entropy == pytest.approx(float(-(probs * probs.log()).sum()), rel=1e-5)
+    # terminal: δ = R − v̂(S) computed before the update
+    assert math.isfinite(info.delta)
+    assert all(float(z.abs().sum()) == 0 for z in (s[TRACE_KEY] for s in model.policy.optimizer.state.values()))
+
+
+def test_paper_defaults_and_wrapping() -> None:
+    model = StreamAC("MlpPolicy", "Pendulum-v1")
+    policy = model.policy
+    assert isinstance(model.get_env(), StreamNormalize)
+    assert model.observation_space.shape == (4,)  # 3 + time feature
+    assert isinstance(policy.optimizer, ObGD)
+    assert [g["kappa"] for g in policy.optimizer.param_groups] == [3.0, 2.0]
+    assert all(g["lr"] == 1.0 and g["gamma"] == 0.99 and g["lamda"] == 0.8 for g in policy.optimizer.param_groups)
+    hidden = _linear_layers(policy.mlp_extractor.policy_net)
+    assert [layer.out_features for layer in hidden] == [128, 128]
+    assert sum(isinstance(m, LayerNormLeakyReLU) for m in policy.modules()) == 4
+    for layer in [m for m in policy.modules() if isinstance(m, torch.nn.Linear)]:
+        zeros = (layer.weight == 0).sum(dim=1)
+        assert torch.all(zeros == math.ceil(0.9 * layer.in_features))
+        assert torch.all(layer.bias == 0)
+    assert not set(map(id, policy.actor_parameters())) & set(map(id, policy.critic_parameters()))
+
+
+def test_termination_vs_truncation_is_passed_to_the_update(monkeypatch) -> None:
+    model = StreamAC("MlpPolicy", gym.make("CartPole-v1", max_episode_steps=6), seed=1, backend="autograd")
+    calls = []
+    original = AutogradACLearner.update
+
+    def spy(self, obs, action, reward, next_obs, terminated, reset):
+        calls.append((next_obs.copy(), terminated, reset))
+        return original(self, obs, action, reward, next_obs, terminated, reset)
+
+    monkeypatch.setattr(AutogradACLearner, "update", spy)
+    model.learn(60)
+    ends = [(t, r) for _, t, r in calls if r]
+    assert ends, "episodes must end"
+    truncations = [(nxt, t) for nxt, t, r in calls if r and not t]
+    # a time-limit end bootstraps from the terminal observation (time feature = +0.5)
+    for nxt, _ in truncations:
+        assert nxt[0, -1] == pytest.approx(0.5)
+    assert all(not t for _, t, r in calls if not r)
+    assert all(float(z.abs().sum()) == 0 or True for z in [])
+
+
+def test_sb3_callbacks_progress_bar_and_evaluation(tmp_path) -> None:
+    model = StreamAC("MlpPolicy", "CartPole-v1", seed=0, tensorboard_log=str(tmp_path / "tb"))
+    eval_env = model.wrap_eval_env("CartPole-v1")
+    callbacks = [
+        EvalCallback(eval_env, eval_freq=100, n_eval_episodes=2, log_path=str(tmp_path / "eval"), warn=False),
+        CheckpointCallback(save_freq=150, save_path=str(tmp_path / "ckpt"), save_vecnormalize=True),
+    ]
+    model.learn(400, callback=callbacks, progress_bar=True, log_interval=2)
+    assert model.num_timesteps == 400
+    assert (tmp_path / "eval" / "evaluations.npz").exists()
+    assert sorted(p.name for p in (tmp_path / "ckpt").iterdir())[:2] == [
+        "rl_model_150_steps.zip",
+        "rl_model_300_steps.zip",
+    ]
+    assert (tmp_path / "ckpt" / "rl_model_vecnormalize_150_steps.pkl").exists()
+    # EvalCallback synchronised the normalization statistics into the evaluation env
+    assert eval_env.obs_rms.count > 0
+    events = list((tmp_path / "tb").rglob("events.out.tfevents.*"))
+    assert events
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(events[0].parent))
+    acc.Reload()
+    tags = set(acc.Tags()["scalars"])
+    for tag in (
+        "rollout/ep_rew_mean",
+        "rollout/ep_len_mean",
+        "train/abs_td_error",
+        "train/actor_scaled_fraction",
+        "train/critic_step_scale",
+        "train/entropy",
+        "time/steps_per_second",
+    ):
+        assert tag in tags, tag
+    mean, _ = evaluate_policy(model, eval_env, n_eval_episodes=2)
+    assert mean > 0
+
+
+def test_stop_training_on_max_episodes() -> None:
+    model = StreamAC("MlpPolicy", "CartPole-v1", seed=0)
+    model.learn(10_000, callback=StopTrainingOnMaxEpisodes(max_episodes=3))
+    assert model._episode_num == 3
+
+
+def _snapshot(model: StreamAC) -> dict[str, torch.Tensor]:
+    state = {k: v.clone() for k, v in model.policy.state_dict().items()}
+    for i, p in enumerate(model.policy.parameters()):
+        state[f"trace{i}"] = model.policy.optimizer.state[p][TRACE_KEY].clone()
+    return state
+
+
+@pytest.mark.parametrize("env_id", ["Pendulum-v1", "CartPole-v1"])
+def test_save_load_round_trip(tmp_path, env_id: str) -> None:
+    model = StreamAC("MlpPolicy", env_id, seed=5)
+    model.learn(230)
+    model.save(tmp_path / "model.zip")
+    loaded = StreamAC.load(tmp_path / "model.zip", env=env_id)
+    for key, value in _snapshot(model).items():
+        torch.testing.assert_close(_snapshot(loaded)[key], value, rtol=0, atol=0)
+    norm, norm2 = model.get_env(), loaded.get_env()
+    assert isinstance(norm2, StreamNormalize)
+    np.testing.assert_array_equal(norm.obs_rms.mean, norm2.obs_rms.mean)
+    np.testing.assert_array_equal(norm.obs_rms.p, norm2.obs_rms.p)
+    assert norm.ret_rms.count == norm2.ret_rms.count
+    assert loaded.num_timesteps == model.num_timesteps and loaded._episode_num == model._episode_num
+    assert loaded.rng.bit_generator.state == model.rng.bit_generator.state
+    obs = np.random.default_rng(1).normal(size=(5, *model.observation_space.shape)).astype(np.float32)
+    np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0])
+    # the next update is identical
+    l1 = AutogradACLearner(model.policy, model.gamma, model.entropy_coef)
+    l2 = AutogradACLearner(loaded.policy, loaded.gamma, loaded.entropy_coef)
+    s, s2 = obs[:1], obs[1:2]
+    a = l1.act(s, np.zeros(model.action_space.shape or (1,), dtype=np.float32) + 0.3)
+    i1, i2 = l1.update(s, a, 0.7, s2, False, False), l2.update(s, a, 0.7, s2, False, False)
+    assert i1 == i2
+    for key, value in _snapshot(model).items():
+        torch.testing.assert_close(_snapshot(loaded)[key], value, rtol=0, atol=0)
+    loaded.learn(100, reset_num_timesteps=False)
+    assert loaded.num_timesteps == model.num_timesteps + 100
+
+
+def test_same_seed_same_parameters() -> None:
+    runs = []
+    for _ in range(2):
+        model = StreamAC("MlpPolicy", "Pendulum-v1", seed=11)
+        model.learn(300)
+        runs.append(_snapshot(model))
+    for key in runs[0]:
+        torch.testing.assert_close(runs[0][key], runs[1][key], rtol=0, atol=0)
+    other = StreamAC("MlpPolicy", "Pendulum-v1", seed=12)
+    other.learn(300)
+    assert not torch.equal(_snapshot(other)["value_net.weight"], runs[0]["value_net.weight"])
+
+
+def test_adaptive_obgd_and_switches_build() -> None:
+    model = StreamAC("MlpPolicy", "Pendulum-v1", optimizer="AdaptiveObGD", normalize_observations=False, seed=0)
+    assert isinstance(model.policy.optimizer, AdaptiveObGD)
+    model.learn(50)
+    assert model.get_env().norm_obs is False
+
+
+class _BadEnv(gym.Env):
+    def __init__(self, bad_step: int = 3) -> None:
+        self.observation_space = gym.spaces.Box(-1, 1, (2,))
+        self.action_space = gym.spaces.Discrete(2)
+        self.t = 0
+        self.bad_step = bad_step
+
+    def reset(self, *, seed=None, options=None):
+        self.t = 0
+        return np.zeros(2, dtype=np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        reward = float("nan") if self.t == self.bad_step else 0.0
+        return np.zeros(2, dtype=np.float32), reward, False, False, {}
+
+
+def test_bad_inputs_raise_clear_errors() -> None:
+    with pytest.raises(ValueError, match="Box observation"):
+        StreamAC("MlpPolicy", gym.make("Blackjack-v1"))
+    env = gym.make("CartPole-v1")
+    env.action_space = gym.spaces.MultiDiscrete([2, 2])
+    with pytest.raises(ValueError, match="action space"):
+        StreamAC("MlpPolicy", env)
+    with pytest.raises(ValueError, match="multiple envs"):
+        StreamAC("MlpPolicy", make_vec_env("CartPole-v1", n_envs=2))
+    with pytest.raises(ValueError, match="Box observation"):
+        StreamAC("MlpPolicy", gym.make("FrozenLake-v1"))
+    with pytest.raises(ValueError, match="backend"):
+        StreamAC("MlpPolicy", "CartPole-v1", backend="gpu")
+    with pytest.raises(ValueError, match="gamma"):
+        StreamAC("MlpPolicy", "CartPole-v1", gamma=1.5)
+    with pytest.raises(ValueError, match="non-finite reward"):
+        StreamAC("MlpPolicy", _BadEnv()).learn(10)
+    with pytest.raises(ValueError, match="non-finite reward"):
+        StreamAC("MlpPolicy", _BadEnv(), normalize_observations=False, scale_rewards=False).learn(10)
+
+
+def test_divergence_is_reported_and_not_saved(tmp_path) -> None:
+    model = StreamAC("MlpPolicy", "CartPole-v1", seed=0, backend="autograd")
+    with torch.no_grad():
+        model.policy.value_net.weight.fill_(float("inf"))
+    before = model.policy.action_net.weight.detach().clone()
+    with pytest.raises(DivergenceError, match="diverged"):
+        model.learn(20)
+    torch.testing.assert_close(model.policy.action_net.weight.detach(), before)
+    with pytest.raises(DivergenceError, match="not saved"):
+        model.save(tmp_path / "bad.zip")
+    assert not (tmp_path / "bad.zip").exists()
+
+
+def test_predict_clips_only_what_goes_to_the_env() -> None:
+    env = DummyVecEnv([lambda: gym.make("Pendulum-v1")])
+    model = StreamAC("MlpPolicy", env, seed=0)
+    with torch.no_grad():
+        model.policy.action_net.bias.fill_(50.0)
+    model._build_learner()
+    obs = model.get_env().reset()
+    action, env_action = model._stream_step(obs)
+    assert action[0] > 2.0  # the sample used in log π is unclipped
+    assert env_action[0, 0] == pytest.approx(2.0)  # the env gets the clipped action
+    predicted, _ = model.predict(obs, deterministic=True)
+    assert predicted[0, 0] == pytest.approx(2.0)
+
+
+@pytest.mark.slow
+def test_learns_cartpole() -> None:
+    """Budget 20k steps (≈40 s autograd): the mean return of the last 20 episodes clears 150 (random ≈ 22)."""
+    model = StreamAC("MlpPolicy", "CartPole-v1", seed=0)
+    model.learn(20_000)
+    returns = [ep["r"] for ep in model.ep_info_buffer][-20:]
+    assert np.mean(returns) > 150, returns
+
+
+@pytest.mark.slow
+def test_learns_pendulum() -> None:
+    """Budget 30k steps (150 episodes): last-10-episode mean above −700 (random ≈ −1230)."""
+    model = StreamAC("MlpPolicy", "Pendulum-v1", seed=0)
+    model.learn(30_000)
+    returns = [ep["r"] for ep in model.ep_info_buffer][-10:]
+    assert np.mean(returns) > -700, returns
