@@ -351,9 +351,9 @@ def test_learns_cartpole() -> None:
 
 
 @pytest.mark.slow
-def test_learns_pendulum() -> None:
-    """Budget 30k steps (150 episodes): last-10-episode mean above −700 (random ≈ −1230)."""
-    model = StreamAC("MlpPolicy", "Pendulum-v1", seed=0)
-    model.learn(30_000)
+def test_learns_inverted_pendulum() -> None:
+    """MuJoCo, continuous: budget 20k steps; the last 10 episodes average over 500 (random ≈ 5–10, cap 1000)."""
+    model = StreamAC("MlpPolicy", "InvertedPendulum-v4", seed=0)
+    model.learn(20_000)
     returns = [ep["r"] for ep in model.ep_info_buffer][-10:]
-    assert np.mean(returns) > -700, returns
+    assert np.mean(returns) > 500, returns

@@ -1,0 +1,3 @@
+from sb3_stream.cli import main
+
+main()
