@@ -26,13 +26,17 @@ import numpy as np
 import torch
 from gymnasium import spaces
 from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.env_util import is_wrapped
+from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import safe_mean
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize, unwrap_vec_normalize
+from stable_baselines3.common.vec_env.patch_gym import _patch_env
 
 from sb3_stream.common.normalize import StreamNormalize, check_finite
 from sb3_stream.common.utils import DivergenceError, check_finite_parameters, configure_single_sample_torch
+from sb3_stream.common.vec_env import StreamVecEnv
 
 SelfStreamAlgorithm = TypeVar("SelfStreamAlgorithm", bound="StreamAlgorithm")
 
@@ -170,6 +174,16 @@ class StreamAlgorithm(BaseAlgorithm):
             self._setup_model()
 
     # ------------------------------------------------------------------ environment
+    @staticmethod
+    def _wrap_env(env: GymEnv, verbose: int = 0, monitor_wrapper: bool = True) -> VecEnv:
+        """SB3's wrapping (Monitor, VecEnv, image transpose) with the lean :class:`StreamVecEnv`."""
+        if not isinstance(env, VecEnv):
+            env = _patch_env(env)
+            if not is_wrapped(env, Monitor) and monitor_wrapper:
+                env = Monitor(env)
+            env = StreamVecEnv([lambda: env])  # type: ignore[list-item, return-value]
+        return BaseAlgorithm._wrap_env(env, verbose, monitor_wrapper)
+
     def _check_spaces(self) -> None:
         if not isinstance(self.action_space, self.accepted_action_spaces):
             accepted = ", ".join(space.__name__ for space in self.accepted_action_spaces)

@@ -63,6 +63,14 @@ class WelfordMeanVar:
 
     def update_one(self, x: np.ndarray | float) -> None:
         """Add one sample of shape ``shape``."""
+        if self.mean.ndim == 0:  # scalar statistics (the reward trace): plain float arithmetic
+            self.count += 1
+            mean = float(self.mean)
+            diff = float(x) - mean
+            mean += diff / self.count
+            self.p = np.float64(float(self.p) + diff * (float(x) - mean))
+            self.mean = np.float64(mean)
+            return
         self.count += 1
         diff = x - self.mean
         self.mean = self.mean + diff / self.count
@@ -80,6 +88,71 @@ class WelfordMeanVar:
 
     def __repr__(self) -> str:
         return f"WelfordMeanVar(count={self.count}, mean={self.mean!r}, var={self.var!r})"
+
+
+def _welford_normalize_py(
+    x: np.ndarray, mean: np.ndarray, p: np.ndarray, count: int, training: bool, normalize: bool, eps: float, out: np.ndarray
+) -> int:
+    """
+    One observation through Algorithm 6, in place: update ``mean``/``p`` with ``x`` (if ``training``), write
+    ``(x − μ)/√(σ² + ε)`` (or ``x``) into ``out[:x.size]``. Returns the new count, or −1 if ``x`` is not finite.
+    """
+    if x.dtype.kind == "f" and not np.isfinite(x).all():
+        return -1
+    if training:
+        count += 1
+        diff = x - mean
+        mean += diff / count
+        p += diff * (x - mean)
+    n = x.size
+    if normalize:
+        var = p / (count - 1) if count >= 2 else np.ones_like(p)
+        out[:n] = (x - mean) / np.sqrt(var + eps)
+    else:
+        out[:n] = x
+    return count
+
+
+def _compile_welford_kernel() -> Any:
+    """The numba version of :func:`_welford_normalize_py` (a few µs less per step), or the numpy one."""
+    try:
+        import numba
+    except ImportError:
+        return _welford_normalize_py
+
+    @numba.njit(cache=True, nogil=True)
+    def welford_normalize(x, mean, p, count, training, normalize, eps, out):  # pragma: no cover - compiled
+        n = x.size
+        for i in range(n):
+            if not np.isfinite(x[i]):
+                return -1
+        if training:
+            count += 1
+        for i in range(n):
+            xi = float(x[i])
+            if training:
+                d = xi - mean[i]
+                mean[i] += d / count
+                p[i] += d * (xi - mean[i])
+            if normalize:
+                var = p[i] / (count - 1) if count >= 2 else 1.0
+                out[i] = (xi - mean[i]) / np.sqrt(var + eps)
+            else:
+                out[i] = xi
+        return count
+
+    return welford_normalize
+
+
+_WELFORD_KERNEL: Any = None
+
+
+def welford_kernel() -> Any:
+    """The (lazily compiled, cached on disk) per-observation Welford kernel."""
+    global _WELFORD_KERNEL
+    if _WELFORD_KERNEL is None:
+        _WELFORD_KERNEL = _compile_welford_kernel()
+    return _WELFORD_KERNEL
 
 
 def _time_limit(venv: VecEnv) -> int | None:
@@ -169,6 +242,7 @@ class StreamNormalize(VecNormalize):
         self._elapsed = np.zeros(self.num_envs, dtype=np.int64)
         self._inner_observation_space = obs_space
         self.observation_space = self._outer_space(obs_space)
+        self._kernel = welford_kernel()
 
     def _outer_space(self, space: spaces.Box) -> spaces.Box:
         """The observation space seen by the agent: floats when normalized, plus the time feature."""
@@ -190,11 +264,13 @@ class StreamNormalize(VecNormalize):
         state = self.__dict__.copy()
         del state["venv"]
         state.pop("class_attributes", None)
+        state.pop("_kernel", None)
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
         self.venv = None  # type: ignore[assignment]
+        self._kernel = welford_kernel()
 
     def set_venv(self, venv: VecEnv) -> None:
         """Attach an (unwrapped) VecEnv after unpickling; checks its observation space."""
@@ -236,18 +312,23 @@ class StreamNormalize(VecNormalize):
             self._elapsed = stats["elapsed"].copy()
 
     # ------------------------------------------------------------------ transforms
-    def _process_obs(self, x: np.ndarray, elapsed: int) -> np.ndarray:
-        """Update (if training) and normalize one observation, then append the time feature."""
-        if self.norm_obs:
-            rms = self.obs_rms
-            if self.training:
-                rms.update_one(x)
-            var = rms.p / (rms.count - 1) if rms.count >= 2 else 1.0
-            x = (x - rms.mean) / np.sqrt(var + self.epsilon)
+    def _process_obs(self, x: np.ndarray, elapsed: int, out: np.ndarray, where: str = "environment") -> None:
+        """Update (if training) and normalize one observation into ``out``, then add the time feature."""
+        rms = self.obs_rms
+        flat_out = out.reshape(-1)
+        count = self._kernel(
+            np.ravel(x), rms.mean.reshape(-1), rms.p.reshape(-1), rms.count, self.training and self.norm_obs,
+            self.norm_obs, self.epsilon, flat_out,
+        )
+        if count < 0:
+            if self.check_inputs:
+                check_finite(np.asarray(x), where=where)
+            count = rms.count  # not checking: the statistics stay untouched, the output is non-finite
+            flat_out[: x.size] = np.ravel(x)
+        rms.count = count
         if self.time_feature:
             assert self.max_episode_steps is not None
-            x = np.append(np.ravel(x), elapsed / self.max_episode_steps - 0.5)
-        return np.asarray(x, dtype=np.float32)
+            flat_out[-1] = elapsed / self.max_episode_steps - 0.5
 
     def _normalize_obs(self, obs: np.ndarray, obs_rms: Any) -> np.ndarray:  # type: ignore[override]
         return ((obs - obs_rms.mean) / np.sqrt(obs_rms.var + self.epsilon)).astype(np.float32)
@@ -273,40 +354,45 @@ class StreamNormalize(VecNormalize):
     # ------------------------------------------------------------------ VecEnv API
     def step_wait(self) -> VecEnvStepReturn:
         obs, rewards, dones, infos = self.venv.step_wait()
-        if self.check_inputs:
+        if self.check_inputs and not np.isfinite(rewards).all():
             check_finite(np.asarray(obs), rewards)
         self.old_obs = obs
         self.old_reward = rewards
-        self._elapsed += 1
-        out = np.empty((self.num_envs, *self.observation_space.shape), dtype=np.float32)
+        shape = self.observation_space.shape
+        out = np.empty((self.num_envs, *shape), dtype=np.float32)
         for i in range(self.num_envs):
+            elapsed = int(self._elapsed[i]) + 1
             if dones[i]:
                 terminal = infos[i].get("terminal_observation")
                 if terminal is not None:
-                    if self.check_inputs:
-                        check_finite(np.asarray(terminal), where="environment (terminal observation)")
-                    infos[i]["terminal_observation"] = self._process_obs(terminal, int(self._elapsed[i]))
-                self._elapsed[i] = 0
-            out[i] = self._process_obs(obs[i], int(self._elapsed[i]))
+                    processed = np.empty(shape, dtype=np.float32)
+                    self._process_obs(terminal, elapsed, processed, "environment (terminal observation)")
+                    infos[i]["terminal_observation"] = processed
+                elapsed = 0
+            self._elapsed[i] = elapsed
+            self._process_obs(obs[i], elapsed, out[i])
         if self.norm_reward:
-            # u ← γ(1−T)u + r, with T the done flag of this step
-            self.returns = self.returns * self.gamma * (1.0 - dones) + rewards
-            if self.training:
-                for i in range(self.num_envs):
-                    self.ret_rms.update_one(self.returns[i])
-        return out, self.normalize_reward(rewards), dones, infos
+            ret_rms = self.ret_rms
+            for i in range(self.num_envs):
+                # u ← γ(1−T)u + r, with T the done flag of this step
+                u = 0.0 if dones[i] else self.gamma * float(self.returns[i])
+                u += float(rewards[i])
+                self.returns[i] = u
+                if self.training:
+                    ret_rms.update_one(u)
+            scale = 1.0 / math.sqrt(float(ret_rms.var) + self.epsilon)
+            return out, (rewards * scale).astype(np.float32), dones, infos
+        return out, rewards.astype(np.float32), dones, infos
 
     def reset(self) -> np.ndarray:  # type: ignore[override]
         obs = self.venv.reset()
         assert isinstance(obs, np.ndarray), "StreamNormalize supports array observations only"
-        if self.check_inputs:
-            check_finite(obs)
         self.old_obs = obs
         self.returns = np.zeros(self.num_envs)
         self._elapsed = np.zeros(self.num_envs, dtype=np.int64)
         out = np.empty((self.num_envs, *self.observation_space.shape), dtype=np.float32)
         for i in range(self.num_envs):
-            out[i] = self._process_obs(obs[i], 0)
+            self._process_obs(obs[i], 0, out[i])
         return out
 
     @staticmethod
