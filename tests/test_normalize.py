@@ -138,3 +138,30 @@ def test_non_finite_inputs_raise() -> None:
     venv.reset()
     with pytest.raises(NonFiniteInputError, match="reward"):
         venv.step(np.array([0]))
+
+
+def test_stream_vec_env_matches_dummy_vec_env() -> None:
+    from sb3_stream.common.vec_env import StreamVecEnv
+
+    def make():
+        return gym.make("CartPole-v1", max_episode_steps=15)
+
+    lean, ref = StreamVecEnv([make]), DummyVecEnv([make])
+    lean.seed(3)
+    ref.seed(3)
+    np.testing.assert_array_equal(lean.reset(), ref.reset())
+    rng = np.random.default_rng(0)
+    n_done = 0
+    for _ in range(80):
+        action = rng.integers(2, size=1)
+        o1, r1, d1, i1 = lean.step(action)
+        o2, r2, d2, i2 = ref.step(action)
+        np.testing.assert_array_equal(o1, o2)
+        np.testing.assert_array_equal(r1, r2)
+        np.testing.assert_array_equal(d1, d2)
+        assert o1.dtype == o2.dtype and r1.dtype == r2.dtype
+        assert i1[0]["TimeLimit.truncated"] == i2[0]["TimeLimit.truncated"]
+        if d1[0]:
+            n_done += 1
+            np.testing.assert_array_equal(i1[0]["terminal_observation"], i2[0]["terminal_observation"])
+    assert n_done >= 3

@@ -1,0 +1,180 @@
+"""
+Throughput benchmark: end-to-end environment steps per second, all in one process with one thread.
+
+For StreamAC on HalfCheetah-v4 and StreamQ on MinAtar Breakout and CartPole-v1 it measures the fused and
+the autograd backend, the environment floor (a random-policy loop through the very same wrappers:
+Monitor, StreamVecEnv, StreamNormalize) and SB3's PPO / SAC / DQN with their rl-zoo defaults on the same
+environments, then prints a table with the ratios fused/autograd and agent/floor and writes it as JSON.
+
+    python benchmarks/throughput.py                      # default budgets (a few minutes)
+    python benchmarks/throughput.py --steps 5000 --json throughput.json
+
+Compile / warm-up time (numba kernels, first steps) is measured separately and not counted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from typing import Any
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("MKL_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+torch.set_num_threads(1)
+torch.set_flush_denormal(True)
+
+CASES = [
+    # (label, algo, env id, policy, zoo baselines)
+    ("HalfCheetah-v4", "StreamAC", "HalfCheetah-v4", "MlpPolicy", ["ppo", "sac"]),
+    ("MinAtar/Breakout-v1", "StreamQ", "MinAtar/Breakout-v1", "CnnPolicy", ["ppo", "dqn"]),
+    ("CartPole-v1", "StreamQ", "CartPole-v1", "MlpPolicy", ["ppo", "dqn"]),
+]
+
+
+def _make_env(env_id: str) -> Any:
+    from sb3_stream.envs import make_env
+
+    return make_env(env_id)
+
+
+def _timed_learn(model: Any, warmup: int, steps: int) -> tuple[float, float]:
+    """(seconds for the warm-up learn call, steps per second of the timed learn call)."""
+    start = time.perf_counter()
+    model.learn(warmup, log_interval=None)
+    warm = time.perf_counter() - start
+    start = time.perf_counter()
+    model.learn(steps, log_interval=None, reset_num_timesteps=False)
+    return warm, steps / (time.perf_counter() - start)
+
+
+def stream_agent(algo: str, env_id: str, policy: str, backend: str, steps: int, warmup: int) -> dict[str, Any]:
+    import sb3_stream
+
+    cls = getattr(sb3_stream, algo)
+    model = cls(policy, _make_env(env_id), seed=0, backend=backend)
+    warm, sps = _timed_learn(model, warmup, steps)
+    return {"steps_per_second": sps, "warmup_seconds": warm, "backend": model.learner_backend}
+
+
+def env_floor(algo: str, env_id: str, policy: str, steps: int) -> dict[str, Any]:
+    """Random actions through the agent's own wrapped VecEnv (no action selection, no update)."""
+    import sb3_stream
+
+    model = getattr(sb3_stream, algo)(policy, _make_env(env_id), seed=0, backend="autograd")
+    venv = model.get_env()
+    space = venv.action_space
+    space.seed(0)
+    actions = [np.array([space.sample()]) for _ in range(1000)]
+    venv.reset()
+    start = time.perf_counter()
+    for i in range(steps):
+        venv.step(actions[i % 1000])
+    return {"steps_per_second": steps / (time.perf_counter() - start)}
+
+
+def _zoo_hyperparams(algo: str, env_id: str) -> dict[str, Any]:
+    """rl-zoo3's defaults for ``env_id`` (or the closest entry: ``atari`` for MinAtar)."""
+    import rl_zoo3
+    import yaml
+
+    path = os.path.join(os.path.dirname(rl_zoo3.__file__), "hyperparams", f"{algo}.yml")
+    with open(path) as f:
+        table = yaml.safe_load(f)
+    key = env_id if env_id in table else ("atari" if "MinAtar" in env_id else None)
+    if key is None:
+        key = next(k for k in table if "HalfCheetah" in k) if "HalfCheetah" in env_id else None
+    params = dict(table[key]) if key else {}
+    params["_zoo_key"] = key
+    return params
+
+
+def sb3_baseline(algo: str, env_id: str, steps: int) -> dict[str, Any]:
+    from rl_zoo3.exp_manager import ExperimentManager  # noqa: F401  (namespace for policy_kwargs)
+    from stable_baselines3 import DQN, PPO, SAC
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    params = _zoo_hyperparams(algo, env_id)
+    key = params.pop("_zoo_key")
+    for drop in ("n_timesteps", "frame_stack", "env_wrapper", "callback", "normalize_kwargs"):
+        params.pop(drop, None)
+    normalize = params.pop("normalize", False)
+    n_envs = int(params.pop("n_envs", 1))
+    policy = params.pop("policy", "MlpPolicy")
+    if "MinAtar" in env_id:
+        policy = "MlpPolicy"  # NatureCNN does not fit 10×10 inputs; the zoo's Atari values otherwise
+        n_envs = min(n_envs, 8)
+    if isinstance(params.get("policy_kwargs"), str):
+        import torch.nn as nn  # noqa: F401
+
+        params["policy_kwargs"] = eval(params["policy_kwargs"], {"nn": torch.nn, "th": torch, "dict": dict})
+    for name in ("learning_rate", "clip_range"):
+        value = params.get(name)
+        if isinstance(value, str) and value.startswith("lin_"):
+            params[name] = float(value[4:])
+    venv = make_vec_env(lambda: _make_env(env_id), n_envs=n_envs, seed=0)
+    if normalize:
+        venv = VecNormalize(venv)
+    cls = {"ppo": PPO, "sac": SAC, "dqn": DQN}[algo]
+    learning_starts = int(params.get("learning_starts", 0))
+    if "learning_starts" in params:
+        params["learning_starts"] = min(learning_starts, 1000)  # measure the training regime, not warm-up
+    model = cls(policy, venv, seed=0, device="cpu", **params)
+    warmup = max(int(params.get("learning_starts", 0)) + 100, int(params.get("n_steps", 0)) * n_envs)
+    warm, sps = _timed_learn(model, warmup, steps)
+    return {"steps_per_second": sps, "warmup_seconds": warm, "zoo_entry": key, "n_envs": n_envs}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--steps", type=int, default=10_000, help="timed steps per stream measurement")
+    parser.add_argument("--baseline-steps", type=int, default=3_000, help="timed steps per SB3 baseline")
+    parser.add_argument("--warmup", type=int, default=1_000)
+    parser.add_argument("--skip-baselines", action="store_true")
+    parser.add_argument("--json", default="throughput.json")
+    args = parser.parse_args()
+
+    rows = []
+    for label, algo, env_id, policy, baselines in CASES:
+        row: dict[str, Any] = {"env": label, "algo": algo}
+        row["fused"] = stream_agent(algo, env_id, policy, "fused", args.steps, args.warmup)
+        row["autograd"] = stream_agent(algo, env_id, policy, "autograd", max(args.steps // 5, 1000), args.warmup)
+        row["env_floor"] = env_floor(algo, env_id, policy, args.steps)
+        if not args.skip_baselines:
+            for name in baselines:
+                row[name] = sb3_baseline(name, env_id, args.baseline_steps)
+        fused, auto, floor = (row[k]["steps_per_second"] for k in ("fused", "autograd", "env_floor"))
+        row["fused_over_autograd"] = fused / auto
+        row["agent_step_over_floor_step"] = floor / fused  # (1/fused) / (1/floor)
+        rows.append(row)
+        print(f"done: {label}", flush=True)
+
+    header = f"{'env':<22} {'algo':<9} {'fused':>8} {'autograd':>9} {'floor':>8} {'fused/auto':>10} {'step/floor':>10}"
+    extra = sorted({k for r in rows for k in r if k in ("ppo", "sac", "dqn")})
+    header += "".join(f" {name.upper():>8}" for name in extra)
+    print("\nsteps per second (one process, one thread)")
+    print(header)
+    for r in rows:
+        line = (
+            f"{r['env']:<22} {r['algo']:<9} {r['fused']['steps_per_second']:>8.0f} "
+            f"{r['autograd']['steps_per_second']:>9.0f} {r['env_floor']['steps_per_second']:>8.0f} "
+            f"{r['fused_over_autograd']:>9.1f}x {r['agent_step_over_floor_step']:>9.2f}x"
+        )
+        line += "".join(f" {r[name]['steps_per_second']:>8.0f}" if name in r else f" {'-':>8}" for name in extra)
+        print(line)
+    print("\ncompile / warm-up seconds (fused):", {r["env"]: round(r["fused"]["warmup_seconds"], 2) for r in rows})
+    meta = {"machine": platform.platform(), "processor": platform.processor(), "cpus": os.cpu_count()}
+    with open(args.json, "w") as f:
+        json.dump({"meta": meta, "rows": rows}, f, indent=2)
+    print(f"written: {args.json}")
+
+
+if __name__ == "__main__":
+    main()
