@@ -80,7 +80,9 @@ def main() -> None:
             results = pool.starmap(run_one, jobs)
     else:
         results = [run_one(*job) for job in jobs]
-    print(f"{'algo':<12} {'env':<22} {'seed':>4} {'backend':<9} {'steps/s':>9} {'episodes':>8} {'return(last 10%)':>17}")
+    print(
+        f"{'algo':<12} {'env':<22} {'seed':>4} {'backend':<9} {'steps/s':>9} {'episodes':>8} {'return(last 10%)':>17}"
+    )
     for r in results:
         print(
             f"{r['algo']:<12} {r['env']:<22} {r['seed']:>4} {r['backend']:<9} {r['steps_per_second']:>9.0f} "

@@ -60,7 +60,7 @@ def _train(argv: list[str]) -> None:
     if args.tensorboard_log:
         kwargs["tensorboard_log"] = args.tensorboard_log
     model = cls(policy, env, **kwargs)
-    callbacks = []
+    callbacks: list[Any] = []
     if args.eval_freq > 0:
         eval_env = model.wrap_eval_env(make_env(args.env))
         callbacks.append(

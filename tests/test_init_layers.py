@@ -12,7 +12,9 @@ from sb3_stream.common.init import lecun_init_, n_zeros_per_unit, sparse_init_
 from sb3_stream.common.layers import LayerNormLeakyReLU, layer_norm
 
 
-@pytest.mark.parametrize("layer", [nn.Linear(37, 11), nn.Linear(128, 128), nn.Conv2d(4, 16, 3), nn.Conv2d(3, 8, (5, 2))])
+@pytest.mark.parametrize(
+    "layer", [nn.Linear(37, 11), nn.Linear(128, 128), nn.Conv2d(4, 16, 3), nn.Conv2d(3, 8, (5, 2))]
+)
 @pytest.mark.parametrize("sparsity", [0.9, 0.5, 0.0])
 def test_sparse_init_zero_counts_range_and_bias(layer: nn.Module, sparsity: float) -> None:
     torch.manual_seed(0)

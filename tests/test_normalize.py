@@ -61,7 +61,7 @@ def test_observation_normalization_and_reward_scaling_follow_the_paper() -> None
     first = venv.reset()
     seen.append(obs[0])
     np.testing.assert_allclose(first[0], (obs[0] - obs[0]) / np.sqrt(1 + 1e-8), atol=1e-6)
-    for step in range(1, 40):
+    for _ in range(1, 40):
         new_obs, r, dones, infos = venv.step(np.array([0]))
         # the observation of this step updates the statistics first, then is normalized
         if dones[0]:

@@ -52,8 +52,8 @@ def _transcribed_ac_update(
     policy, obs, action, reward, next_obs, terminated, gamma, lamda, tau, traces_pi, traces_v, alpha
 ):
     """Algorithm 7 + appendix E for the Gaussian policy, by hand (autograd only for ∇)."""
-    pi_hidden = [(l.weight, l.bias) for l in _linear_layers(policy.mlp_extractor.policy_net)]
-    v_hidden = [(l.weight, l.bias) for l in _linear_layers(policy.mlp_extractor.value_net)]
+    pi_hidden = [(lin.weight, lin.bias) for lin in _linear_layers(policy.mlp_extractor.policy_net)]
+    v_hidden = [(lin.weight, lin.bias) for lin in _linear_layers(policy.mlp_extractor.value_net)]
     theta = [t for pair in pi_hidden for t in pair] + [
         policy.action_net.weight,
         policy.action_net.bias,

@@ -387,7 +387,7 @@ class StreamAlgorithm(BaseAlgorithm):
             actions, env_actions = self._stream_step(obs)  # type: ignore[arg-type]
             new_obs, rewards, dones, infos = env.step(env_actions)
             if check_inputs:
-                check_finite(new_obs, rewards)
+                check_finite(np.asarray(new_obs), rewards)
             self.num_timesteps += 1
             done = bool(dones[0])
             if done:

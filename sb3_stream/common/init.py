@@ -13,7 +13,9 @@ INIT_LAYERS = (nn.Linear, nn.Conv1d, nn.Conv2d, nn.Conv3d)
 
 def _fan_in(weight: torch.Tensor) -> int:
     if weight.dim() < 2:
-        raise ValueError(f"SparseInit needs a weight with at least 2 dims (out, in, ...), got shape {tuple(weight.shape)}")
+        raise ValueError(
+            f"SparseInit needs a weight with at least 2 dims (out, in, ...), got shape {tuple(weight.shape)}"
+        )
     return int(weight[0].numel())  # in_features for Linear; c_in · kh · kw for Conv
 
 
@@ -23,7 +25,9 @@ def n_zeros_per_unit(fan_in: int, sparsity: float) -> int:
 
 
 @torch.no_grad()
-def sparse_init_weight_(weight: torch.Tensor, sparsity: float = 0.9, generator: torch.Generator | None = None) -> torch.Tensor:
+def sparse_init_weight_(
+    weight: torch.Tensor, sparsity: float = 0.9, generator: torch.Generator | None = None
+) -> torch.Tensor:
     """
     In place: ``W ~ U[−1/√fan_in, 1/√fan_in]``, then for every output unit (row of a Linear weight,
     output channel of a Conv kernel) exactly ``ceil(sparsity · fan_in)`` randomly chosen inputs are

@@ -65,14 +65,14 @@ class WelfordMeanVar:
         """Add one sample of shape ``shape``."""
         if self.mean.ndim == 0:  # scalar statistics (the reward trace): plain float arithmetic
             self.count += 1
-            mean = float(self.mean)
-            diff = float(x) - mean
-            mean += diff / self.count
-            self.p = np.float64(float(self.p) + diff * (float(x) - mean))
-            self.mean = np.float64(mean)
+            m = float(self.mean)
+            diff = float(x) - m
+            m += diff / self.count
+            self.p = np.array(float(self.p) + diff * (float(x) - m))
+            self.mean = np.array(m)
             return
         self.count += 1
-        diff = x - self.mean
+        diff = np.asarray(x, dtype=np.float64) - self.mean
         self.mean = self.mean + diff / self.count
         self.p = self.p + diff * (x - self.mean)
 
@@ -91,7 +91,14 @@ class WelfordMeanVar:
 
 
 def _welford_normalize_py(
-    x: np.ndarray, mean: np.ndarray, p: np.ndarray, count: int, training: bool, normalize: bool, eps: float, out: np.ndarray
+    x: np.ndarray,
+    mean: np.ndarray,
+    p: np.ndarray,
+    count: int,
+    training: bool,
+    normalize: bool,
+    eps: float,
+    out: np.ndarray,
 ) -> int:
     """
     One observation through Algorithm 6, in place: update ``mean``/``p`` with ``x`` (if ``training``), write
@@ -193,6 +200,10 @@ class StreamNormalize(VecNormalize):
     :param check_inputs: raise :class:`NonFiniteInputError` on NaN / Inf observations or rewards
     """
 
+    obs_rms: WelfordMeanVar  # type: ignore[assignment]
+    ret_rms: WelfordMeanVar  # type: ignore[assignment]
+    observation_space: spaces.Box
+
     def __init__(
         self,
         venv: VecEnv,
@@ -226,8 +237,8 @@ class StreamNormalize(VecNormalize):
         self.clip_obs = math.inf
         self.clip_reward = math.inf
         self.check_inputs = check_inputs
-        self.obs_rms = WelfordMeanVar(obs_space.shape)  # type: ignore[assignment]
-        self.ret_rms = WelfordMeanVar(())  # type: ignore[assignment]
+        self.obs_rms = WelfordMeanVar(obs_space.shape)
+        self.ret_rms = WelfordMeanVar(())
         self.returns = np.zeros(self.num_envs)
         self.old_reward = np.array([])
 
@@ -317,8 +328,14 @@ class StreamNormalize(VecNormalize):
         rms = self.obs_rms
         flat_out = out.reshape(-1)
         count = self._kernel(
-            np.ravel(x), rms.mean.reshape(-1), rms.p.reshape(-1), rms.count, self.training and self.norm_obs,
-            self.norm_obs, self.epsilon, flat_out,
+            np.ravel(x),
+            rms.mean.reshape(-1),
+            rms.p.reshape(-1),
+            rms.count,
+            self.training and self.norm_obs,
+            self.norm_obs,
+            self.epsilon,
+            flat_out,
         )
         if count < 0:
             if self.check_inputs:
@@ -354,6 +371,7 @@ class StreamNormalize(VecNormalize):
     # ------------------------------------------------------------------ VecEnv API
     def step_wait(self) -> VecEnvStepReturn:
         obs, rewards, dones, infos = self.venv.step_wait()
+        assert isinstance(obs, np.ndarray), "StreamNormalize supports array observations only"
         if self.check_inputs and not np.isfinite(rewards).all():
             check_finite(np.asarray(obs), rewards)
         self.old_obs = obs

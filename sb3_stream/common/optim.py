@@ -17,13 +17,28 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 import torch
 from torch import Tensor
 from torch.optim import Optimizer
 
 TRACE_KEY = "eligibility_trace"
+
+
+@runtime_checkable
+class StreamOptimizer(Protocol):
+    """What the stream algorithms need from an optimizer (all optimizers of this module provide it)."""
+
+    param_groups: list[dict[str, Any]]
+    #: ``α_eff / α`` of the last step per parameter group
+    last_step_scale: list[float]
+    #: ``‖z‖₁`` of the last step per parameter group
+    last_trace_norm: list[float]
+
+    def step(self, delta: float, reset: bool = False) -> None: ...
+
+    def reset_traces(self) -> None: ...
 
 
 def _check_hyperparameters(lr: float, gamma: float, lamda: float, kappa: float) -> None:
@@ -373,4 +388,6 @@ def get_stream_optimizer_class(name: str | type[Optimizer]) -> type[Optimizer]:
     try:
         return STREAM_OPTIMIZERS[name]
     except KeyError:
-        raise ValueError(f"Unknown optimizer {name!r}: expected one of {sorted(STREAM_OPTIMIZERS)} or a class") from None
+        raise ValueError(
+            f"Unknown optimizer {name!r}: expected one of {sorted(STREAM_OPTIMIZERS)} or a class"
+        ) from None

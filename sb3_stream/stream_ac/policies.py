@@ -27,7 +27,9 @@ class SoftplusGaussianDistribution(DiagGaussianDistribution):
     :param action_dim: dimension of the action space
     """
 
-    def proba_distribution_from_std(self, mean_actions: torch.Tensor, std: torch.Tensor) -> SoftplusGaussianDistribution:
+    def proba_distribution_from_std(
+        self, mean_actions: torch.Tensor, std: torch.Tensor
+    ) -> SoftplusGaussianDistribution:
         """Create the distribution ``N(mean_actions, diag(std²))``."""
         self.distribution = torch.distributions.Normal(mean_actions, std, validate_args=False)
         return self
@@ -144,6 +146,7 @@ class StreamACPolicy(ActorCriticPolicy):
             self.std_net = nn.Linear(latent_pi, action_dim)
         else:
             assert isinstance(self.action_dist, CategoricalDistribution)
+            assert isinstance(self.action_space, spaces.Discrete)
             #: softmax logits head
             self.action_net = nn.Linear(latent_pi, int(self.action_space.n))
         self.value_net = nn.Linear(self.mlp_extractor.latent_dim_vf, 1)
@@ -188,7 +191,9 @@ MlpPolicy = StreamACPolicy
 class CnnPolicy(StreamACPolicy):
     """Stream AC policy for MinAtar-style pixel inputs (``MinAtarCNN`` features, one FC 128 layer)."""
 
-    def __init__(self, observation_space: spaces.Space, action_space: spaces.Space, lr_schedule: Schedule, **kwargs: Any):
+    def __init__(
+        self, observation_space: spaces.Space, action_space: spaces.Space, lr_schedule: Schedule, **kwargs: Any
+    ):
         from sb3_stream.common.torch_layers import AtariCNN, MinAtarCNN
 
         if "features_extractor_class" not in kwargs:

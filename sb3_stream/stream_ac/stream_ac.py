@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from typing import Any, ClassVar, TypeVar
+from typing import Any, ClassVar, TypeVar, cast
 
 import numpy as np
 import torch
@@ -13,7 +13,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 
 from sb3_stream.common.base import StreamAlgorithm, is_finite, sign
 from sb3_stream.common.learner import ACLearner, ACUpdateInfo
-from sb3_stream.common.optim import get_stream_optimizer_class
+from sb3_stream.common.optim import StreamOptimizer, get_stream_optimizer_class
 from sb3_stream.stream_ac.policies import CnnPolicy, MlpPolicy, StreamACPolicy
 
 SelfStreamAC = TypeVar("SelfStreamAC", bound="StreamAC")
@@ -34,7 +34,7 @@ class AutogradACLearner(ACLearner):
 
     def __init__(self, policy: StreamACPolicy, gamma: float, entropy_coef: float) -> None:
         self.policy = policy
-        self.optimizer = policy.optimizer
+        self.optimizer = cast(StreamOptimizer, policy.optimizer)
         self.gamma = gamma
         self.entropy_coef = entropy_coef
         self.continuous = isinstance(policy.action_space, spaces.Box)
@@ -45,7 +45,7 @@ class AutogradACLearner(ACLearner):
 
     def act(self, obs: np.ndarray, noise: np.ndarray) -> np.ndarray:
         with torch.no_grad():
-            dist = self.policy.get_distribution(self._tensor(obs)).distribution
+            dist: Any = self.policy.get_distribution(self._tensor(obs)).distribution
             if self.continuous:
                 action = dist.mean[0] + dist.stddev[0] * torch.as_tensor(noise, dtype=dist.mean.dtype)
                 return action.cpu().numpy()
@@ -64,18 +64,17 @@ class AutogradACLearner(ACLearner):
         dist = policy.get_distribution(S)
         A = torch.as_tensor(action, device=self.device)[None]
         log_prob = dist.log_prob(A).sum()  # log π(A|S, θ)
-        entropy = dist.entropy().sum()  # H(π(·|S, θ))
+        entropy = cast(torch.Tensor, dist.entropy()).sum()  # H(π(·|S, θ))
         entropy_value = float(entropy.detach())
         # One backward: the actor and critic share no parameters, so p.grad holds ∇_w v̂(S) for the
         # critic and ∇_θ(log π(A|S) + τ sign(δ) H) for the actor.
-        self.optimizer.zero_grad(set_to_none=True)
+        self.policy.optimizer.zero_grad(set_to_none=True)
         (v + log_prob + self.entropy_coef * sign(delta) * entropy).backward()
         if not math.isfinite(delta):
             return ACUpdateInfo(delta, entropy_value, math.nan, math.nan, math.nan)
         # z ← γλz + ∇…; w ← w + α_eff δ z (ObGD with κ_π for θ, κ_v for w); z ← 0 at episode end
-        self.optimizer.step(delta, reset=reset)  # type: ignore[call-arg]
-        scales = self.optimizer.last_step_scale  # type: ignore[attr-defined]
-        norms = self.optimizer.last_trace_norm  # type: ignore[attr-defined]
+        self.optimizer.step(delta, reset=reset)
+        scales, norms = self.optimizer.last_step_scale, self.optimizer.last_trace_norm
         return ACUpdateInfo(delta, entropy_value, scales[0], scales[1], norms[0] + norms[1])
 
 
@@ -197,10 +196,10 @@ class StreamAC(StreamAlgorithm):
             "optimizer_class": optimizer_class,
             "optimizer_kwargs": {"gamma": self.gamma, "lamda": self.lamda, **self.optimizer_kwargs},
         }
-        self.policy = self.policy_class(self.observation_space, self.action_space, self.lr_schedule, **policy_kwargs)
-        self.policy = self.policy.to(self.device)
-        if not isinstance(self.policy, StreamACPolicy):
-            raise TypeError(f"StreamAC needs a StreamACPolicy subclass, got {type(self.policy).__name__}")
+        policy = self.policy_class(self.observation_space, self.action_space, self.lr_schedule, **policy_kwargs)
+        if not isinstance(policy, StreamACPolicy):
+            raise TypeError(f"StreamAC needs a StreamACPolicy subclass, got {type(policy).__name__}")
+        self.policy = policy.to(self.device)
         self._continuous = isinstance(self.action_space, spaces.Box)
         if self._continuous:
             assert isinstance(self.action_space, spaces.Box)
@@ -215,7 +214,9 @@ class StreamAC(StreamAlgorithm):
             except ImportError as err:
                 learner, reason = None, f"fused backend not importable: {err}"
             else:
-                learner, reason = make_fused_ac_learner(self.policy, self.policy.optimizer, self.gamma, self.entropy_coef)
+                learner, reason = make_fused_ac_learner(
+                    self.policy, self.policy.optimizer, self.gamma, self.entropy_coef
+                )
             if learner is not None:
                 return learner, reason
             if backend == "fused":
@@ -224,7 +225,7 @@ class StreamAC(StreamAlgorithm):
         return AutogradACLearner(self.policy, self.gamma, self.entropy_coef), "requested"
 
     def _reset_traces(self) -> None:
-        self.policy.optimizer.reset_traces()  # type: ignore[attr-defined]
+        cast(StreamOptimizer, self.policy.optimizer).reset_traces()
 
     def _stream_step(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         # A ~ π(·|S, θ): the learner maps standard draws to an (unclipped) action
