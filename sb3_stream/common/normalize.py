@@ -72,9 +72,10 @@ class WelfordMeanVar:
             self.mean = np.array(m)
             return
         self.count += 1
-        diff = np.asarray(x, dtype=np.float64) - self.mean
-        self.mean = self.mean + diff / self.count
-        self.p = self.p + diff * (x - self.mean)
+        sample = np.asarray(x, dtype=np.float64)
+        delta = sample - self.mean
+        self.mean = self.mean + delta / self.count
+        self.p = self.p + delta * (sample - self.mean)
 
     def update(self, batch: np.ndarray) -> None:
         """Add every row of ``batch`` (shape ``(n, *shape)``) in order."""
