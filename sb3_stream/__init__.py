@@ -6,6 +6,9 @@ from sb3_stream.common.normalize import StreamNormalize, WelfordMeanVar
 from sb3_stream.common.optim import AdaptiveObGD, ObGD, TraceAdam, TraceSGD
 from sb3_stream.common.utils import DivergenceError
 from sb3_stream.stream_ac import StreamAC
+from sb3_stream.stream_q import StreamQ
+from sb3_stream.stream_sarsa import StreamSARSA
+from sb3_stream.stream_td import StreamTD
 
 __version__ = "0.1.0"
 
@@ -16,6 +19,9 @@ __all__ = [
     "ObGD",
     "StreamAC",
     "StreamNormalize",
+    "StreamQ",
+    "StreamSARSA",
+    "StreamTD",
     "TraceAdam",
     "TraceSGD",
     "WelfordMeanVar",

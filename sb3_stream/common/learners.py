@@ -1,0 +1,121 @@
+"""
+The autograd reference learner of the value-based stream-x algorithms (Stream Q(λ), SARSA(λ) and
+TD(λ)), and the backend choice shared by them (fused kernel when it supports the network, autograd
+otherwise).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+from torch import nn
+
+from sb3_stream.common.learner import ValueLearner, ValueUpdateInfo
+
+
+class AutogradValueLearner(ValueLearner):
+    """
+    The reference value-network update with PyTorch autograd; works for any network (any features
+    extractor, activation or architecture) and any stream optimizer with ``step(delta, reset)``,
+    ``reset_traces()``, ``last_step_scale`` and ``last_trace_norm`` (the network must be the
+    optimizer's first parameter group).
+
+    Per :meth:`update`: ``δ = target − q̂(S, index)``; if ``cut_trace`` the trace is zeroed; the
+    gradient ``∇q̂(S, index)`` is written to ``p.grad`` and ``optimizer.step(δ, reset)`` applies
+    ``z ← γλ z + ∇q̂(S, index)`` and the (ObGD) step. Nothing changes when δ is not finite.
+
+    Forward reuse: :meth:`values` keeps the autograd graph of its last two observations; an
+    :meth:`update` on one of those *same array objects* backpropagates through it instead of running
+    the forward pass again, as long as no parameter changed in between (checked with the tensors'
+    version counters, so updates, ``load_state_dict`` and ``set_parameters`` all invalidate it).
+
+    :param network: the value network ``S ↦ q̂(S, ·)`` (``n`` outputs; ``n = 1`` for a state value)
+    :param optimizer: the stream optimizer holding the network's parameters (and their traces)
+    """
+
+    backend: ClassVar[str] = "autograd"
+
+    #: number of observations whose forward graphs :meth:`values` keeps for reuse
+    CACHE_SIZE: ClassVar[int] = 2
+
+    def __init__(self, network: nn.Module, optimizer: torch.optim.Optimizer) -> None:
+        self.network = network
+        self.optimizer = optimizer
+        parameter = next(network.parameters(), None)
+        self.device = parameter.device if parameter is not None else torch.device("cpu")
+        self._parameters = list(network.parameters())
+        # (observation array, weights version, output with its graph); the array is kept so that its id
+        # stays unique while cached
+        self._cache: list[tuple[np.ndarray, int, torch.Tensor]] = []
+
+    def _weights_version(self) -> int:
+        """Sum of the parameters' in-place version counters: changes whenever a weight is modified."""
+        return sum(p._version for p in self._parameters)
+
+    def _forward(self, obs: np.ndarray) -> torch.Tensor:
+        """``q̂(S, ·)`` with its autograd graph, shape ``(n,)``; reuses a cached graph for the same array."""
+        version = self._weights_version()
+        for cached_obs, cached_version, output in self._cache:
+            if cached_obs is obs and cached_version == version:
+                return output
+        with torch.enable_grad():
+            output = self.network(torch.as_tensor(obs, device=self.device))[0]
+        self._cache.append((obs, version, output))
+        if len(self._cache) > self.CACHE_SIZE:
+            self._cache.pop(0)
+        return output
+
+    def clear_cache(self) -> None:
+        """Forget the cached forward passes (call after changing the weights outside :meth:`update`)."""
+        self._cache = []
+
+    def values(self, obs: np.ndarray) -> np.ndarray:
+        return self._forward(obs).detach().cpu().numpy()
+
+    def update(self, obs: np.ndarray, index: int, target: float, cut_trace: bool, reset: bool) -> ValueUpdateInfo:
+        q = self._forward(obs)[index]  # q̂(S, index; w)
+        delta = float(target) - float(q.detach())  # δ = target − q̂(S, index)
+        if not math.isfinite(delta):
+            return ValueUpdateInfo(delta, math.nan, math.nan)
+        optimizer = self.optimizer
+        if cut_trace:
+            optimizer.reset_traces()  # type: ignore[attr-defined]
+        optimizer.zero_grad(set_to_none=True)
+        q.backward()  # p.grad = ∇q̂(S, index)
+        self._cache = []  # the graphs are freed by backward / stale after the step
+        # z ← γλz + ∇q̂(S, index); w ← w + α_eff δ z; z ← 0 afterwards if reset
+        optimizer.step(delta, reset=reset)  # type: ignore[call-arg, call-overload]
+        scale = optimizer.last_step_scale[0]  # type: ignore[attr-defined]
+        trace_norm = optimizer.last_trace_norm[0]  # type: ignore[attr-defined]
+        return ValueUpdateInfo(delta, scale, trace_norm)
+
+
+def make_value_learner(
+    network: nn.Module, optimizer: torch.optim.Optimizer, n_outputs: int, backend: str
+) -> tuple[Any, str]:
+    """
+    Build the per-step learner of a value network for ``backend``.
+
+    :param network: the value network (its leaf modules in registration order are the forward pass)
+    :param optimizer: its stream optimizer
+    :param n_outputs: number of outputs of the network (actions, or 1)
+    :param backend: ``"auto"`` (fused kernel when supported, else autograd), ``"fused"`` (raise when
+        unsupported) or ``"autograd"``
+    :return: the learner and a message explaining the choice
+    """
+    if backend == "autograd":
+        return AutogradValueLearner(network, optimizer), "requested"
+    try:
+        from sb3_stream.fused.learners import make_fused_value_learner
+    except ImportError as err:
+        learner, reason = None, f"fused backend not importable: {err}"
+    else:
+        learner, reason = make_fused_value_learner(network, optimizer, n_outputs)
+    if learner is not None:
+        return learner, reason
+    if backend == "fused":
+        raise ValueError(f"backend='fused' was requested but the fused backend cannot run this model: {reason}")
+    return AutogradValueLearner(network, optimizer), f"autograd ({reason})"
