@@ -357,3 +357,15 @@ def test_learns_inverted_pendulum() -> None:
     model.learn(20_000)
     returns = [ep["r"] for ep in model.ep_info_buffer][-10:]
     assert np.mean(returns) > 500, returns
+
+
+def test_policy_alone_saves_and_loads(tmp_path) -> None:
+    from sb3_stream.stream_ac import StreamACPolicy
+
+    model = StreamAC("MlpPolicy", "Pendulum-v1", seed=0)
+    model.learn(50)
+    model.policy.save(tmp_path / "policy.pth")
+    policy = StreamACPolicy.load(tmp_path / "policy.pth")
+    obs = np.zeros((2, 4), dtype=np.float32)
+    np.testing.assert_array_equal(policy.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
+    assert policy.optimizer.param_groups[0]["lr"] == 1.0

@@ -66,7 +66,7 @@ def test_next_action_is_chosen_before_the_update_and_executed_next(backend: str)
     )  # fmt: skip
     calls, choices = instrument(model)
     records = record_updates(model, before=lambda: {"n0": len(choices)}, after=lambda: {"n1": len(choices)})
-    executed = StepRecorder(lambda cb: int(cb.locals["env_actions"][0]))
+    executed = StepRecorder(lambda cb: int(cb.locals["actions"][0]))
     model.learn(300, callback=executed, log_interval=None)
     assert len(records) == 300
     for t, rec in enumerate(records):

@@ -198,7 +198,7 @@ class ActionRecorder(BaseCallback):
         self.actions: list[int] = []
 
     def _on_step(self) -> bool:
-        self.actions.append(int(self.locals["env_actions"][0]))
+        self.actions.append(int(self.locals["actions"][0]))
         return True
 
 

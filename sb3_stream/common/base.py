@@ -20,7 +20,7 @@ import time
 import warnings
 from abc import abstractmethod
 from collections.abc import Iterable
-from typing import Any, ClassVar, TypeVar
+from typing import Any, ClassVar, TypeVar, cast
 
 import numpy as np
 import torch
@@ -35,6 +35,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecNormalize, unwrap_vec_no
 from stable_baselines3.common.vec_env.patch_gym import _patch_env
 
 from sb3_stream.common.normalize import StreamNormalize, check_finite
+from sb3_stream.common.optim import StreamOptimizer
 from sb3_stream.common.utils import DivergenceError, check_finite_parameters, configure_single_sample_torch
 from sb3_stream.common.vec_env import StreamVecEnv
 
@@ -293,9 +294,9 @@ class StreamAlgorithm(BaseAlgorithm):
             print(f"{type(self).__name__}: {self.learner_backend} update backend ({reason})")
         self._backend_reason = reason
 
-    @abstractmethod
     def _reset_traces(self) -> None:
         """Zero every eligibility trace (episode boundary outside the learn loop, e.g. env reset)."""
+        cast(StreamOptimizer, self.policy.optimizer).reset_traces()
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "learner", "_step_stats"]
@@ -384,8 +385,9 @@ class StreamAlgorithm(BaseAlgorithm):
         check_inputs = not isinstance(self._vec_normalize_env, StreamNormalize)
         while self.num_timesteps < total_timesteps:
             obs = self._last_obs
-            actions, env_actions = self._stream_step(obs)  # type: ignore[arg-type]
-            new_obs, rewards, dones, infos = env.step(env_actions)
+            # ``actions`` is what callbacks see (as in SB3): the batch sent to the environment
+            learner_action, actions = self._stream_step(obs)  # type: ignore[arg-type]
+            new_obs, rewards, dones, infos = env.step(actions)
             if check_inputs:
                 check_finite(np.asarray(new_obs), rewards)
             self.num_timesteps += 1
@@ -396,7 +398,7 @@ class StreamAlgorithm(BaseAlgorithm):
                 terminated = not info.get("TimeLimit.truncated", False)
             else:
                 next_obs, terminated = new_obs, False
-            self._stream_update(obs, actions, float(rewards[0]), next_obs, terminated, done, new_obs)  # type: ignore[arg-type]
+            self._stream_update(obs, learner_action, float(rewards[0]), next_obs, terminated, done, new_obs)  # type: ignore[arg-type]
             self._last_obs = new_obs  # type: ignore[assignment]
             self._last_episode_starts = dones
             self._update_current_progress_remaining(self.num_timesteps, total_timesteps)

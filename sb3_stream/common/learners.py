@@ -7,6 +7,7 @@ otherwise).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any, ClassVar
 
 import numpy as np
@@ -93,29 +94,50 @@ class AutogradValueLearner(ValueLearner):
         return ValueUpdateInfo(delta, scale, trace_norm)
 
 
-def make_value_learner(
-    network: nn.Module, optimizer: torch.optim.Optimizer, n_outputs: int, backend: str
+def select_learner(
+    backend: str,
+    fused_factory: Callable[[Any], tuple[Any, str]],
+    autograd_factory: Callable[[], Any],
 ) -> tuple[Any, str]:
     """
-    Build the per-step learner of a value network for ``backend``.
+    The backend choice shared by all algorithms: the fused kernel when it supports the model, else the
+    autograd reference.
 
-    :param network: the value network (its leaf modules in registration order are the forward pass)
-    :param optimizer: its stream optimizer
-    :param n_outputs: number of outputs of the network (actions, or 1)
-    :param backend: ``"auto"`` (fused kernel when supported, else autograd), ``"fused"`` (raise when
-        unsupported) or ``"autograd"``
+    :param backend: ``"auto"`` (fused when supported), ``"fused"`` (raise when unsupported) or ``"autograd"``
+    :param fused_factory: called with the ``sb3_stream.fused.learners`` module; returns
+        ``(learner or None, reason)``
+    :param autograd_factory: builds the autograd learner
     :return: the learner and a message explaining the choice
     """
     if backend == "autograd":
-        return AutogradValueLearner(network, optimizer), "requested"
+        return autograd_factory(), "requested"
     try:
-        from sb3_stream.fused.learners import make_fused_value_learner
+        from sb3_stream.fused import learners as fused_learners
     except ImportError as err:
         learner, reason = None, f"fused backend not importable: {err}"
     else:
-        learner, reason = make_fused_value_learner(network, optimizer, n_outputs)
+        learner, reason = fused_factory(fused_learners)
     if learner is not None:
         return learner, reason
     if backend == "fused":
         raise ValueError(f"backend='fused' was requested but the fused backend cannot run this model: {reason}")
-    return AutogradValueLearner(network, optimizer), f"autograd ({reason})"
+    return autograd_factory(), f"autograd ({reason})"
+
+
+def make_value_learner(
+    network: nn.Module, optimizer: torch.optim.Optimizer, n_outputs: int, backend: str
+) -> tuple[Any, str]:
+    """
+    Build the per-step learner of a value network for ``backend`` (see :func:`select_learner`).
+
+    :param network: the value network (its leaf modules in registration order are the forward pass)
+    :param optimizer: its stream optimizer
+    :param n_outputs: number of outputs of the network (actions, or 1)
+    :param backend: ``"auto"``, ``"fused"`` or ``"autograd"``
+    :return: the learner and a message explaining the choice
+    """
+    return select_learner(
+        backend,
+        lambda fused: fused.make_fused_value_learner(network, optimizer, n_outputs),
+        lambda: AutogradValueLearner(network, optimizer),
+    )

@@ -11,6 +11,7 @@ from stable_baselines3.common.distributions import CategoricalDistribution, Diag
 from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, FlattenExtractor
 from stable_baselines3.common.type_aliases import Schedule
+from stable_baselines3.common.utils import ConstantSchedule
 from torch import nn
 
 from sb3_stream.common.init import lecun_init_, sparse_init_
@@ -126,6 +127,8 @@ class StreamACPolicy(ActorCriticPolicy):
         for key in ("use_sde", "log_std_init", "squash_output", "full_std", "use_expln"):
             data.pop(key, None)
         data.update(
+            # the current step size, so that a policy saved alone rebuilds its optimizer (SB3's dummy is 0)
+            lr_schedule=ConstantSchedule(float(self.optimizer.param_groups[0]["lr"])),
             layer_norm=self.layer_norm,
             sparse_init=self.sparse_init,
             sparsity=self.sparsity,

@@ -13,6 +13,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 
 from sb3_stream.common.base import StreamAlgorithm, is_finite, sign
 from sb3_stream.common.learner import ACLearner, ACUpdateInfo
+from sb3_stream.common.learners import select_learner
 from sb3_stream.common.optim import StreamOptimizer, get_stream_optimizer_class
 from sb3_stream.stream_ac.policies import CnnPolicy, MlpPolicy, StreamACPolicy
 
@@ -208,24 +209,12 @@ class StreamAC(StreamAlgorithm):
             self._action_high = self.action_space.high.astype(np.float32)
 
     def _make_learner(self, backend: str) -> tuple[ACLearner, str]:
-        if backend != "autograd":
-            try:
-                from sb3_stream.fused.learners import make_fused_ac_learner
-            except ImportError as err:
-                learner, reason = None, f"fused backend not importable: {err}"
-            else:
-                learner, reason = make_fused_ac_learner(
-                    self.policy, self.policy.optimizer, self.gamma, self.entropy_coef
-                )
-            if learner is not None:
-                return learner, reason
-            if backend == "fused":
-                raise ValueError(f"backend='fused' was requested but the fused backend cannot run this model: {reason}")
-            return AutogradACLearner(self.policy, self.gamma, self.entropy_coef), f"autograd ({reason})"
-        return AutogradACLearner(self.policy, self.gamma, self.entropy_coef), "requested"
-
-    def _reset_traces(self) -> None:
-        cast(StreamOptimizer, self.policy.optimizer).reset_traces()
+        policy, gamma, tau = self.policy, self.gamma, self.entropy_coef
+        return select_learner(
+            backend,
+            lambda fused: fused.make_fused_ac_learner(policy, policy.optimizer, gamma, tau),
+            lambda: AutogradACLearner(policy, gamma, tau),
+        )
 
     def _stream_step(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         # A ~ π(·|S, θ): the learner maps standard draws to an (unclipped) action

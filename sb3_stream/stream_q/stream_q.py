@@ -206,9 +206,6 @@ class StreamQ(StreamAlgorithm):
     def _make_learner(self, backend: str) -> tuple[ValueLearner, str]:
         return make_value_learner(self.policy.q_net, self.policy.optimizer, self._n_actions, backend)
 
-    def _reset_traces(self) -> None:
-        self.policy.optimizer.reset_traces()  # type: ignore[attr-defined]
-
     # ------------------------------------------------------------------ acting
     def _epsilon_greedy(self, q_values: np.ndarray) -> tuple[int, bool]:
         """

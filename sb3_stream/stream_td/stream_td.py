@@ -273,9 +273,6 @@ class StreamTD(StreamAlgorithm):
     def _make_learner(self, backend: str) -> tuple[ValueLearner, str]:
         return make_value_learner(self.policy.q_net, self.policy.optimizer, 1, backend)
 
-    def _reset_traces(self) -> None:
-        self.policy.optimizer.reset_traces()  # type: ignore[attr-defined]
-
     def _excluded_save_params(self) -> list[str]:
         excluded = super()._excluded_save_params()
         if isinstance(self.behavior_policy, BaseAlgorithm):
