@@ -80,7 +80,8 @@ class ACLearner(ABC):
         ``z_w ← γλ z_w + ∇v̂(S)``, ``z_θ ← γλ z_θ + ∇(log π(A|S) + τ sign(δ) H(π(·|S)))``, then ObGD on
         both networks with the same δ; traces zeroed afterwards if ``reset``.
 
-        Must not change any parameter or trace when δ or a trace norm is not finite (the caller raises).
+        Must not change any weight when δ or a trace norm is not finite (the caller raises; traces may
+        already hold this step's gradient).
         """
 
 
@@ -102,5 +103,6 @@ class ValueLearner(ABC):
         ``δ = target − q̂(S, index)``; if ``cut_trace`` the trace is zeroed first (Watkins' cut after a
         non-greedy action); ``z ← γλ z + ∇q̂(S, index)``; ObGD step; trace zeroed afterwards if ``reset``.
 
-        Must not change any parameter or trace when δ or the trace norm is not finite (the caller raises).
+        Must not change any weight when δ or the trace norm is not finite (the caller raises; traces may
+        already hold this step's gradient).
         """
