@@ -193,3 +193,17 @@ def test_optimizer_names() -> None:
         get_stream_optimizer_class("RMSprop")
     with pytest.raises(TypeError, match="reset_traces"):
         get_stream_optimizer_class(torch.optim.SGD)
+
+
+@pytest.mark.parametrize("cls", [ObGD, AdaptiveObGD, TraceAdam, TraceSGD])
+def test_deepcopy_and_pickle_keep_a_working_optimizer(cls) -> None:
+    import pickle
+
+    params = _params(3)
+    for p in params:
+        p.grad = torch.ones_like(p)
+    opt = cls(params, lr=1e-3)
+    opt.step(0.5)
+    for clone in (copy.deepcopy(opt), pickle.loads(pickle.dumps(opt))):
+        assert len(clone.last_step_scale) == len(clone.param_groups)
+        assert TRACE_KEY in next(iter(clone.state.values()))

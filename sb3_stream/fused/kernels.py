@@ -1,0 +1,1179 @@
+"""
+Numba kernels of the fused learner backend.
+
+A network is described by a *program*: one ``int64`` array holding a header, one record per layer and
+one row per parameter tensor with the raw addresses of the parameter, its eligibility trace (and, for
+Adaptive ObGD, its second moment and step counter). The kernels read and write those tensors in place
+through the addresses, so the torch modules and the optimizer state see every update and a kernel call
+costs one argument per network instead of one per tensor. A float32 *workspace* (also addressed from
+the header) holds two activation slots (forward passes, with the LayerNorm outputs and the convolution
+patches, cached for the backward pass), the gradients of the activations, the per-layer constants
+(LeakyReLU slope, LayerNorm ε) and scratch space for the gradients of convolution kernels.
+
+Every parameter gradient has the form ``d ⊗ x`` (a linear layer's weight: output gradient ⊗ input; a
+bias: ``[1] ⊗`` output gradient; a convolution kernel: ``[1] ⊗`` its gradient computed into scratch), so one
+pair of loops serves all of them. An update runs in two phases, so that nothing is written when δ or a
+bound is not finite:
+
+1. backward pass: gradients of the activations, and the L1 norm of the *new* trace ``γλz + d ⊗ x`` (or of
+   the Adaptive ObGD direction) computed without writing it;
+2. weight update: the new trace is recomputed from the same formula, written, and added to the weights:
+   ``z ← γλz + ∇f``, ``w ← w + α_eff δ z``, ``z ← 0`` on reset.
+
+The kernels rely on the caller's floating-point mode for subnormal numbers: with torch's
+``set_flush_denormal(True)`` (set by the algorithms) decayed traces flush to zero instead of slowing down.
+
+Fast math is limited to two LLVM flags: ``contract`` (fused multiply-add) everywhere and ``reassoc``
+(vectorized sums) in the functions with reductions. Neither assumes anything about NaN / Inf (the
+divergence checks stay exact) nor approximates a function; they change the rounding at the level of a
+few float32 ulps, like the different summation order of torch's BLAS. The tests compare the result
+with autograd + ObGD over 1,000 updates (≤ 1e-5).
+
+The program layout (header, record and parameter row fields) is shared with
+:mod:`sb3_stream.fused.network`, which builds the programs.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any
+
+import numba
+import numpy as np
+from numba import carray, types
+from numba.extending import intrinsic
+
+# ---------------------------------------------------------------------------------------------------------------
+# Program layout (keep in sync with sb3_stream.fused.network)
+# ---------------------------------------------------------------------------------------------------------------
+#: layer kinds
+LINEAR = 0
+LN_LEAKY = 1
+LEAKY = 2
+CONV2D = 3
+FREE = 4
+
+#: header fields
+H_NLAYERS = 0
+H_NPARAMS = 1
+H_WS = 2  # address of the float32 workspace
+H_WSSIZE = 3
+H_SLOT = 4  # size of one activation slot (slot k starts at k * H_SLOT)
+H_GRAD = 5  # offset of the activation-gradient region (same layout as a slot)
+H_IN = 6  # offset of the network input inside a slot
+H_NIN = 7
+H_OUT = 8  # offset of the network output inside a slot
+H_NOUT = 9
+H_REC = 10  # index of the first layer record in the program
+H_PAR = 11  # index of the first parameter row in the program
+H_ADAPTIVE = 12  # 1: Adaptive ObGD state present (second moments and step counters)
+H_CONST = 13  # absolute workspace offset of the constants 0 and 1
+HEADER = 16
+
+#: layer record fields
+R_KIND = 0
+R_IN = 1  # input offset inside a slot
+R_OUT = 2  # output offset inside a slot
+R_NIN = 3
+R_NOUT = 4
+R_W = 5  # parameter row of the weight (or of the free parameter)
+R_B = 6  # parameter row of the bias, -1 if none
+R_GIN = 7  # 1: propagate the gradient to the input
+R_AUX = 8  # offset inside a slot of: LayerNorm, the normalized values y (n) and 1/σ; Conv2d, the patches
+R_CONST = 9  # absolute workspace offset of the layer constants: slope, eps
+R_C = 10
+R_H = 11
+R_WI = 12
+R_O = 13
+R_KH = 14
+R_KW = 15
+R_SH = 16
+R_SW = 17
+R_HO = 18
+R_WO = 19
+R_SCR = 20  # absolute workspace offset of the Conv2d scratch: kernel gradient, bias gradient, patch gradient
+R_ROWS = 21  # Conv2d: 1 = patches stored as rows R[p, k] (im2row, for C·kh·kw ≥ H_out·W_out), 0 = columns P[k, p]
+RECORD = 24
+
+#: parameter row fields
+P_W = 0
+P_Z = 1
+P_V = 2
+P_STEP = 3
+P_N = 4
+PARAM = 8
+
+#: distribution kinds of the actor
+GAUSSIAN = 0
+SOFTMAX = 1
+
+#: status codes returned by the update kernels
+OK = 0
+BAD_DELTA = 1
+BAD_NORM = 2
+
+#: layout of the float64 info array written by the update kernels
+I_DELTA = 0
+I_ENTROPY = 1
+I_SCALE_A = 2
+I_SCALE_C = 3
+I_BNORM_A = 4  # norm used in the bound (‖z‖₁, or ‖u‖₁ for Adaptive ObGD)
+I_BNORM_C = 5
+I_ZNORM_A = 6  # ‖z‖₁
+I_ZNORM_C = 7
+I_V = 8
+I_V_NEXT = 9
+INFO = 16
+
+_FLAGS = dict(nogil=True, error_model="numpy", boundscheck=False)
+#: fast-math flags of every kernel: fused multiply-add only (one rounding less; NaN / Inf semantics unchanged)
+_FMA = {"contract"}
+#: fast-math flags of the kernels with sums: FMA and reassociation (vectorized reductions)
+_REDUCE = {"reassoc", "contract"}
+
+
+def _jit(signature: str | None = None, fastmath: set[str] = _FMA, inline: bool = False) -> Callable[[Any], Any]:
+    """
+    ``numba.njit`` with on-disk caching (falling back to no caching where no cache folder is writable).
+    An explicit ``signature`` compiles (or loads) the function once, when the module is imported, and
+    avoids one specialization per literal argument; ``inline`` inlines a small helper into its callers.
+    """
+
+    def wrap(fn: Any) -> Any:
+        fm = set(fastmath)
+        njit: Any = numba.njit
+        if inline:
+            return njit(inline="always", fastmath=fm, **_FLAGS)(fn)
+        args = (signature,) if signature is not None else ()
+        try:
+            return njit(*args, cache=True, fastmath=fm, **_FLAGS)(fn)
+        except RuntimeError:  # numba found no writable cache location
+            return njit(*args, cache=False, fastmath=fm, **_FLAGS)(fn)
+
+    return wrap
+
+
+def _f32_ptr_typer(typingctx: Any, addr: Any) -> Any:
+    """Reinterpret an integer address as a ``float32*``."""
+    if not isinstance(addr, types.Integer):
+        return None
+    sig = types.CPointer(types.float32)(addr)
+
+    def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+        return builder.inttoptr(args[0], context.get_value_type(types.CPointer(types.float32)))
+
+    return sig, codegen
+
+
+def _f64_ptr_typer(typingctx: Any, addr: Any) -> Any:
+    """Reinterpret an integer address as a ``float64*``."""
+    if not isinstance(addr, types.Integer):
+        return None
+    sig = types.CPointer(types.float64)(addr)
+
+    def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+        return builder.inttoptr(args[0], context.get_value_type(types.CPointer(types.float64)))
+
+    return sig, codegen
+
+
+#: ``_f32_ptr(addr)`` / ``_f64_ptr(addr)`` inside kernels: an integer address as a typed pointer
+_f32_ptr: Any = intrinsic(_f32_ptr_typer)
+_f64_ptr: Any = intrinsic(_f64_ptr_typer)
+
+
+#: length of the float32 partial sums of the trace norms (summed in float64 across chunks)
+_CHUNK = 512
+
+#: floats of a convolution kernel that the im2row loops expect to keep in the L1 cache
+_L1_FLOATS = 10240
+
+_NET = "int64[::1]"
+_NORMS = "UniTuple(float64, 2)"
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Memory access: float32 arrays given by address and length (no array objects cross function boundaries, so
+# there is no reference counting in the hot paths)
+# ---------------------------------------------------------------------------------------------------------------
+@_jit(inline=True)
+def _f32(addr: int, n: int) -> np.ndarray:
+    return carray(_f32_ptr(addr), (n,))
+
+
+@_jit(inline=True)
+def _ws(net: np.ndarray, offset: int) -> int:
+    """Address of workspace element ``offset``."""
+    return net[H_WS] + 4 * offset
+
+
+@_jit(inline=True)
+def _paddr(net: np.ndarray, row: int, field: int) -> int:
+    return net[net[H_PAR] + row * PARAM + field]
+
+
+@_jit(inline=True)
+def _numel(net: np.ndarray, row: int) -> int:
+    return net[net[H_PAR] + row * PARAM + P_N]
+
+
+@_jit("void(int64, float32, int64)")
+def _fill(y_addr: int, value: np.float32, n: int) -> None:
+    y = _f32(y_addr, n)
+    for i in range(n):
+        y[i] = value
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Trace norms and updates for a gradient of the form G = d ⊗ x (shape (n_out, n_in)): a linear layer's weight;
+# a bias (d = [1], x = the output gradient); a dense gradient (d = [1], x = the gradient); no gradient (d = [0])
+# ---------------------------------------------------------------------------------------------------------------
+@_jit("float64(int64, int64, int64, int64, int64, float32)", fastmath=_REDUCE)
+def _r1_norm(z_a: int, d_a: int, x_a: int, n_out: int, n_in: int, decay: np.float32) -> float:
+    """``Σ |decay·z + d ⊗ x|``."""
+    d = _f32(d_a, n_out)
+    total = 0.0
+    for o in range(n_out):
+        do = d[o]
+        for lo in range(0, n_in, _CHUNK):
+            m = min(_CHUNK, n_in - lo)
+            z = _f32(z_a + 4 * (o * n_in + lo), m)
+            x = _f32(x_a + 4 * lo, m)
+            acc = np.float32(0.0)
+            for i in range(m):
+                acc += abs(decay * z[i] + do * x[i])
+            total += float(acc)
+    return total
+
+
+@_jit(
+    "UniTuple(float64, 2)(int64, int64, int64, int64, int64, int64, float32, float32, float32, float32, float32)",
+    fastmath=_REDUCE,
+)
+def _r1_norm_adaptive(
+    z_a: int,
+    v_a: int,
+    d_a: int,
+    x_a: int,
+    n_out: int,
+    n_in: int,
+    decay: np.float32,
+    beta2: np.float32,
+    om: np.float32,
+    bc: np.float32,
+    eps: np.float32,
+) -> tuple[float, float]:
+    """``(Σ |u|, Σ |z'|)`` for ``z' = decay·z + d ⊗ x``, ``v' = β₂v + om·z'²``, ``u = z' / √(v'/bc + ε)``."""
+    d = _f32(d_a, n_out)
+    total_u = 0.0
+    total_z = 0.0
+    for o in range(n_out):
+        do = d[o]
+        for lo in range(0, n_in, _CHUNK):
+            m = min(_CHUNK, n_in - lo)
+            z = _f32(z_a + 4 * (o * n_in + lo), m)
+            v = _f32(v_a + 4 * (o * n_in + lo), m)
+            x = _f32(x_a + 4 * lo, m)
+            acc_u = np.float32(0.0)
+            acc_z = np.float32(0.0)
+            for i in range(m):
+                zn = decay * z[i] + do * x[i]
+                vn = beta2 * v[i] + om * zn * zn
+                acc_u += abs(zn / np.sqrt(vn / bc + eps))
+                acc_z += abs(zn)
+            total_u += float(acc_u)
+            total_z += float(acc_z)
+    return total_u, total_z
+
+
+@_jit("void(int64, int64, int64, int64, int64, int64, float32, float32, boolean)")
+def _r1_apply(
+    w_a: int, z_a: int, d_a: int, x_a: int, n_out: int, n_in: int, decay: np.float32, coef: np.float32, reset: bool
+) -> None:
+    """``z' = decay·z + d ⊗ x``; ``w += coef·z'``; ``z = 0 if reset else z'``."""
+    d = _f32(d_a, n_out)
+    x = _f32(x_a, n_in)
+    for o in range(n_out):
+        do = d[o]
+        w = _f32(w_a + 4 * o * n_in, n_in)
+        z = _f32(z_a + 4 * o * n_in, n_in)
+        if reset:
+            for i in range(n_in):
+                w[i] += coef * (decay * z[i] + do * x[i])
+                z[i] = 0.0
+        else:
+            for i in range(n_in):
+                zn = decay * z[i] + do * x[i]
+                w[i] += coef * zn
+                z[i] = zn
+
+
+@_jit(
+    "void(int64, int64, int64, int64, int64, int64, int64, float32, float32, float32, float32, float32, float32,"
+    " boolean)"
+)
+def _r1_apply_adaptive(
+    w_a: int,
+    z_a: int,
+    v_a: int,
+    d_a: int,
+    x_a: int,
+    n_out: int,
+    n_in: int,
+    decay: np.float32,
+    coef: np.float32,
+    beta2: np.float32,
+    om: np.float32,
+    bc: np.float32,
+    eps: np.float32,
+    reset: bool,
+) -> None:
+    """Adaptive ObGD: ``z' = decay·z + d ⊗ x``; ``v = β₂v + om·z'²``; ``w += coef·z'/√(v/bc + ε)``; trace written."""
+    d = _f32(d_a, n_out)
+    x = _f32(x_a, n_in)
+    keep = np.float32(0.0) if reset else np.float32(1.0)
+    for o in range(n_out):
+        do = d[o]
+        w = _f32(w_a + 4 * o * n_in, n_in)
+        z = _f32(z_a + 4 * o * n_in, n_in)
+        v = _f32(v_a + 4 * o * n_in, n_in)
+        for i in range(n_in):
+            zn = decay * z[i] + do * x[i]
+            vn = beta2 * v[i] + om * zn * zn
+            w[i] += coef * (zn / np.sqrt(vn / bc + eps))
+            v[i] = vn
+            z[i] = zn * keep
+
+
+@_jit("float32(int64[::1], int64, float64, int64)")
+def _bias_correction(net: np.ndarray, row: int, beta2: float, bias_correction: int) -> np.float32:
+    """``1 − β₂^(t+1)`` for the step counter ``t`` of parameter ``row`` (1 without bias correction)."""
+    if bias_correction:
+        s = carray(_f64_ptr(_paddr(net, row, P_STEP)), (1,))
+        return np.float32(1.0 - beta2 ** (s[0] + 1.0))
+    return np.float32(1.0)
+
+
+@_jit(f"{_NORMS}({_NET}, int64, int64, int64, int64, int64, float32, float32, float32, float32, float64, int64)")
+def _param_norms(
+    net: np.ndarray,
+    row: int,
+    d_a: int,
+    x_a: int,
+    n_out: int,
+    n_in: int,
+    decay: np.float32,
+    beta2: np.float32,
+    om: np.float32,
+    eps: np.float32,
+    b2: float,
+    bcorr: int,
+) -> tuple[float, float]:
+    """Phase 1 of parameter ``row`` with gradient ``d ⊗ x``: ``(bound norm, trace norm)`` of its new trace."""
+    z_a = _paddr(net, row, P_Z)
+    if net[H_ADAPTIVE]:
+        bc = _bias_correction(net, row, b2, bcorr)
+        return _r1_norm_adaptive(z_a, _paddr(net, row, P_V), d_a, x_a, n_out, n_in, decay, beta2, om, bc, eps)
+    nz = _r1_norm(z_a, d_a, x_a, n_out, n_in, decay)
+    return nz, nz
+
+
+@_jit(
+    f"void({_NET}, int64, int64, int64, int64, int64, float32, float32, boolean, float32, float32, float32,"
+    " float64, int64)"
+)
+def _param_apply(
+    net: np.ndarray,
+    row: int,
+    d_a: int,
+    x_a: int,
+    n_out: int,
+    n_in: int,
+    decay: np.float32,
+    coef: np.float32,
+    reset: bool,
+    beta2: np.float32,
+    om: np.float32,
+    eps: np.float32,
+    b2: float,
+    bcorr: int,
+) -> None:
+    """Phase 2 of parameter ``row`` with gradient ``d ⊗ x``."""
+    w_a = _paddr(net, row, P_W)
+    z_a = _paddr(net, row, P_Z)
+    if net[H_ADAPTIVE]:
+        bc = _bias_correction(net, row, b2, bcorr)
+        v_a = _paddr(net, row, P_V)
+        _r1_apply_adaptive(w_a, z_a, v_a, d_a, x_a, n_out, n_in, decay, coef, beta2, om, bc, eps, reset)
+    else:
+        _r1_apply(w_a, z_a, d_a, x_a, n_out, n_in, decay, coef, reset)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Forward pass
+# ---------------------------------------------------------------------------------------------------------------
+@_jit("float64(float64)")
+def _softplus(x: float) -> float:
+    """torch ``F.softplus`` (β = 1, threshold 20)."""
+    if x > 20.0:
+        return x
+    return math.log1p(math.exp(x))
+
+
+@_jit("float64(float64)")
+def _softplus_grad(x: float) -> float:
+    """Derivative of :func:`_softplus` as torch computes it (1 above the threshold)."""
+    if x > 20.0:
+        return 1.0
+    e = math.exp(x)
+    return e / (e + 1.0)
+
+
+@_jit(f"void({_NET}, int64, int64)", fastmath=_REDUCE)
+def _linear_forward(net: np.ndarray, base: int, r: int) -> None:
+    n_in = net[r + R_NIN]
+    n_out = net[r + R_NOUT]
+    x = _f32(_ws(net, base + net[r + R_IN]), n_in)
+    y = _f32(_ws(net, base + net[r + R_OUT]), n_out)
+    w_a = _paddr(net, net[r + R_W], P_W)
+    for o in range(n_out):
+        w = _f32(w_a + 4 * o * n_in, n_in)
+        acc = np.float32(0.0)
+        for i in range(n_in):
+            acc += w[i] * x[i]
+        y[o] = acc
+    if net[r + R_B] >= 0:
+        b = _f32(_paddr(net, net[r + R_B], P_W), n_out)
+        for o in range(n_out):
+            y[o] += b[o]
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Blocked inner loops of the convolutions (four rows per pass: fewer loads and stores per multiply-add)
+# ---------------------------------------------------------------------------------------------------------------
+@_jit("void(int64, int64, int64, int64, int64, float32, float32, float32, float32, int64)")
+def _axpy4(
+    y_a: int,
+    x0_a: int,
+    x1_a: int,
+    x2_a: int,
+    x3_a: int,
+    a0: np.float32,
+    a1: np.float32,
+    a2: np.float32,
+    a3: np.float32,
+    n: int,
+) -> None:
+    """``y += a0·x0 + a1·x1 + a2·x2 + a3·x3``."""
+    y = _f32(y_a, n)
+    x0 = _f32(x0_a, n)
+    x1 = _f32(x1_a, n)
+    x2 = _f32(x2_a, n)
+    x3 = _f32(x3_a, n)
+    for i in range(n):
+        y[i] += (a0 * x0[i] + a1 * x1[i]) + (a2 * x2[i] + a3 * x3[i])
+
+
+@_jit("void(int64, int64, float32, int64)")
+def _axpy(y_a: int, x_a: int, a: np.float32, n: int) -> None:
+    """``y += a·x``."""
+    y = _f32(y_a, n)
+    x = _f32(x_a, n)
+    for i in range(n):
+        y[i] += a * x[i]
+
+
+@_jit("UniTuple(float32, 4)(int64, int64, int64, int64, int64, int64)", fastmath=_REDUCE)
+def _dot4(x0_a: int, x1_a: int, x2_a: int, x3_a: int, v_a: int, n: int) -> tuple[Any, Any, Any, Any]:
+    """``(x0·v, x1·v, x2·v, x3·v)``."""
+    v = _f32(v_a, n)
+    x0 = _f32(x0_a, n)
+    x1 = _f32(x1_a, n)
+    x2 = _f32(x2_a, n)
+    x3 = _f32(x3_a, n)
+    s0 = np.float32(0.0)
+    s1 = np.float32(0.0)
+    s2 = np.float32(0.0)
+    s3 = np.float32(0.0)
+    for i in range(n):
+        vi = v[i]
+        s0 += x0[i] * vi
+        s1 += x1[i] * vi
+        s2 += x2[i] * vi
+        s3 += x3[i] * vi
+    return s0, s1, s2, s3
+
+
+@_jit("float32(int64, int64, int64)", fastmath=_REDUCE)
+def _dot(x_a: int, v_a: int, n: int) -> np.float32:
+    v = _f32(v_a, n)
+    x = _f32(x_a, n)
+    s = np.float32(0.0)
+    for i in range(n):
+        s += x[i] * v[i]
+    return s
+
+
+@_jit("void(int64, int64, int64, int64, int64, int64)")
+def _dots(x_a: int, stride: int, m: int, v_a: int, n: int, out_a: int) -> None:
+    """``out[j] = x_j · v`` for the ``m`` rows ``x_j`` (length ``n``, ``stride`` floats apart)."""
+    out = _f32(out_a, m)
+    j = 0
+    while j + 4 <= m:
+        a = x_a + 4 * j * stride
+        s = 4 * stride
+        out[j], out[j + 1], out[j + 2], out[j + 3] = _dot4(a, a + s, a + 2 * s, a + 3 * s, v_a, n)
+        j += 4
+    while j < m:
+        out[j] = _dot(x_a + 4 * j * stride, v_a, n)
+        j += 1
+
+
+@_jit("void(int64, int64, int64, int64, int64, int64)")
+def _combine(y_a: int, x_a: int, stride: int, coef_a: int, m: int, n: int) -> None:
+    """``y += Σ_j coef[j]·x_j`` over the ``m`` rows ``x_j`` (length ``n``, ``stride`` floats apart)."""
+    coef = _f32(coef_a, m)
+    j = 0
+    while j + 4 <= m:
+        a = x_a + 4 * j * stride
+        s = 4 * stride
+        _axpy4(y_a, a, a + s, a + 2 * s, a + 3 * s, coef[j], coef[j + 1], coef[j + 2], coef[j + 3], n)
+        j += 4
+    while j < m:
+        _axpy(y_a, x_a + 4 * j * stride, coef[j], n)
+        j += 1
+
+
+@_jit("void(int64, int64, int64, int64, int64, int64, int64)")
+def _combine_strided(y_a: int, x_a: int, stride: int, coef_a: int, coef_stride: int, m: int, n: int) -> None:
+    """``y += Σ_j coef[j·coef_stride]·x_j`` (coefficients taken from a column of a matrix)."""
+    coef = _f32(coef_a, (m - 1) * coef_stride + 1)
+    j = 0
+    while j + 4 <= m:
+        a = x_a + 4 * j * stride
+        s = 4 * stride
+        c = j * coef_stride
+        _axpy4(
+            y_a, a, a + s, a + 2 * s, a + 3 * s,
+            coef[c], coef[c + coef_stride], coef[c + 2 * coef_stride], coef[c + 3 * coef_stride], n,
+        )  # fmt: skip
+        j += 4
+    while j < m:
+        _axpy(y_a, x_a + 4 * j * stride, coef[j * coef_stride], n)
+        j += 1
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Convolutions: patches are stored as columns P[k, p] (im2col, k = (c, ky, kx), p = (oy, ox)) when there are more
+# output positions than patch elements (MinAtar), else as rows R[p, k] (im2row, Atari), so that the inner loops
+# run over the longer axis
+# ---------------------------------------------------------------------------------------------------------------
+@_jit(f"void({_NET}, int64, int64, int64)")
+def _gather_patches(net: np.ndarray, base: int, r: int, rows: int) -> None:
+    """Copy the input patches of a convolution into the slot (rows ``R[p, k]`` or columns ``P[k, p]``)."""
+    c_in, h_in, w_in = net[r + R_C], net[r + R_H], net[r + R_WI]
+    kh, kw, sh, sw = net[r + R_KH], net[r + R_KW], net[r + R_SH], net[r + R_SW]
+    h_out, w_out = net[r + R_HO], net[r + R_WO]
+    n_k = c_in * kh * kw
+    n_p = h_out * w_out
+    x_a = _ws(net, base + net[r + R_IN])
+    p_a = _ws(net, base + net[r + R_AUX])
+    if rows:
+        for oy in range(h_out):
+            for ox in range(w_out):
+                p = oy * w_out + ox
+                for c in range(c_in):
+                    for ky in range(kh):
+                        dst = _f32(p_a + 4 * (p * n_k + (c * kh + ky) * kw), kw)
+                        src = _f32(x_a + 4 * ((c * h_in + oy * sh + ky) * w_in + ox * sw), kw)
+                        for kx in range(kw):
+                            dst[kx] = src[kx]
+        return
+    for c in range(c_in):
+        for ky in range(kh):
+            for kx in range(kw):
+                k = (c * kh + ky) * kw + kx
+                for oy in range(h_out):
+                    dst = _f32(p_a + 4 * (k * n_p + oy * w_out), w_out)
+                    src = _f32(x_a + 4 * ((c * h_in + oy * sh + ky) * w_in + kx), (w_out - 1) * sw + 1)
+                    for ox in range(w_out):
+                        dst[ox] = src[ox * sw]
+
+
+@_jit(f"void({_NET}, int64, int64)")
+def _scatter_patches(net: np.ndarray, r: int, gp_a: int) -> None:
+    """Add the gradient of the patches (same layout as :func:`_gather_patches`) to the input gradient."""
+    c_in, h_in, w_in = net[r + R_C], net[r + R_H], net[r + R_WI]
+    kh, kw, sh, sw = net[r + R_KH], net[r + R_KW], net[r + R_SH], net[r + R_SW]
+    h_out, w_out = net[r + R_HO], net[r + R_WO]
+    n_k = c_in * kh * kw
+    n_p = h_out * w_out
+    gin_a = _ws(net, net[H_GRAD] + net[r + R_IN])
+    if net[r + R_ROWS]:
+        for oy in range(h_out):
+            for ox in range(w_out):
+                p = oy * w_out + ox
+                for c in range(c_in):
+                    for ky in range(kh):
+                        src = _f32(gp_a + 4 * (p * n_k + (c * kh + ky) * kw), kw)
+                        dst = _f32(gin_a + 4 * ((c * h_in + oy * sh + ky) * w_in + ox * sw), kw)
+                        for kx in range(kw):
+                            dst[kx] += src[kx]
+        return
+    for c in range(c_in):
+        for ky in range(kh):
+            for kx in range(kw):
+                k = (c * kh + ky) * kw + kx
+                for oy in range(h_out):
+                    src = _f32(gp_a + 4 * (k * n_p + oy * w_out), w_out)
+                    dst = _f32(gin_a + 4 * ((c * h_in + oy * sh + ky) * w_in + kx), (w_out - 1) * sw + 1)
+                    for ox in range(w_out):
+                        dst[ox * sw] += src[ox]
+
+
+@_jit(f"void({_NET}, int64, int64)")
+def _conv_forward(net: np.ndarray, base: int, r: int) -> None:
+    """``y[o, p] = b[o] + Σ_k W[o, k] patch[p, k]``; the patches stay in the slot for the backward pass."""
+    c_out = net[r + R_O]
+    n_k = net[r + R_C] * net[r + R_KH] * net[r + R_KW]
+    n_p = net[r + R_HO] * net[r + R_WO]
+    rows = net[r + R_ROWS]
+    _gather_patches(net, base, r, rows)
+    p_a = _ws(net, base + net[r + R_AUX])
+    y_a = _ws(net, base + net[r + R_OUT])
+    y = _f32(y_a, c_out * n_p)
+    w_a = _paddr(net, net[r + R_W], P_W)
+    if rows:
+        # one dot product per (o, p) over the patch axis
+        if c_out * n_k <= _L1_FLOATS:  # the kernel stays in L1: read each patch once
+            for p in range(n_p):
+                row_a = p_a + 4 * p * n_k
+                o = 0
+                while o + 4 <= c_out:
+                    a = w_a + 4 * o * n_k
+                    s = 4 * n_k
+                    y0, y1, y2, y3 = _dot4(a, a + s, a + 2 * s, a + 3 * s, row_a, n_k)
+                    y[o * n_p + p] = y0
+                    y[(o + 1) * n_p + p] = y1
+                    y[(o + 2) * n_p + p] = y2
+                    y[(o + 3) * n_p + p] = y3
+                    o += 4
+                while o < c_out:
+                    y[o * n_p + p] = _dot(w_a + 4 * o * n_k, row_a, n_k)
+                    o += 1
+        else:
+            for o in range(c_out):
+                _dots(p_a, n_k, n_p, w_a + 4 * o * n_k, n_k, y_a + 4 * o * n_p)
+    else:
+        # y_o = Σ_k W[o, k] P_k over the position axis
+        for o in range(c_out):
+            _fill(y_a + 4 * o * n_p, np.float32(0.0), n_p)
+            _combine(y_a + 4 * o * n_p, p_a, n_p, w_a + 4 * o * n_k, n_k, n_p)
+    if net[r + R_B] >= 0:
+        b = _f32(_paddr(net, net[r + R_B], P_W), c_out)
+        for o in range(c_out):
+            bo = b[o]
+            for p in range(n_p):
+                y[o * n_p + p] += bo
+
+
+@_jit(f"void({_NET}, int64, int64)", fastmath=_REDUCE)
+def _conv_gradients(net: np.ndarray, base: int, r: int) -> None:
+    """Kernel and bias gradients of a convolution into its scratch; input gradient added when needed."""
+    c_out = net[r + R_O]
+    n_k = net[r + R_C] * net[r + R_KH] * net[r + R_KW]
+    n_p = net[r + R_HO] * net[r + R_WO]
+    rows = net[r + R_ROWS]
+    p_a = _ws(net, base + net[r + R_AUX])
+    d_a = _ws(net, net[H_GRAD] + net[r + R_OUT])
+    d = _f32(d_a, c_out * n_p)
+    scr = net[r + R_SCR]
+    gw_a = _ws(net, scr)
+    gb = _f32(_ws(net, scr + c_out * n_k), c_out)
+    gp_a = _ws(net, scr + c_out * n_k + c_out)
+    w_a = _paddr(net, net[r + R_W], P_W)
+    for o in range(c_out):
+        s = np.float32(0.0)
+        for p in range(n_p):
+            s += d[o * n_p + p]
+        gb[o] = s
+    if rows:
+        # gW_o = Σ_p d[o, p] R_p ; gR_p = Σ_o d[o, p] W_o
+        _fill(gw_a, np.float32(0.0), c_out * n_k)
+        if c_out * n_k <= _L1_FLOATS:  # the kernel gradient stays in L1: read each patch once
+            for p0 in range(0, n_p, 4):
+                m = min(4, n_p - p0)
+                for o in range(c_out):
+                    _combine(gw_a + 4 * o * n_k, p_a + 4 * p0 * n_k, n_k, d_a + 4 * (o * n_p + p0), m, n_k)
+        else:
+            for o in range(c_out):
+                _combine(gw_a + 4 * o * n_k, p_a, n_k, d_a + 4 * o * n_p, n_p, n_k)
+        if net[r + R_GIN]:
+            _fill(gp_a, np.float32(0.0), n_p * n_k)
+            for p in range(n_p):
+                _combine_strided(gp_a + 4 * p * n_k, w_a, n_k, d_a + 4 * p, n_p, c_out, n_k)
+            _scatter_patches(net, r, gp_a)
+        return
+    # gW[o, k] = d_o · P_k ; gP_k = Σ_o W[o, k] d_o
+    for o in range(c_out):
+        _dots(p_a, n_p, n_k, d_a + 4 * o * n_p, n_p, gw_a + 4 * o * n_k)
+    if net[r + R_GIN]:
+        _fill(gp_a, np.float32(0.0), n_k * n_p)
+        for k in range(n_k):
+            _combine_strided(gp_a + 4 * k * n_p, d_a, n_p, w_a + 4 * k, n_k, c_out, n_p)
+        _scatter_patches(net, r, gp_a)
+
+
+@_jit(f"void({_NET}, int64, int64)", fastmath=_REDUCE)
+def _layer_norm_leaky_forward(net: np.ndarray, base: int, r: int) -> None:
+    n = net[r + R_NIN]
+    x = _f32(_ws(net, base + net[r + R_IN]), n)
+    out = _f32(_ws(net, base + net[r + R_OUT]), n)
+    aux = _f32(_ws(net, base + net[r + R_AUX]), n + 1)
+    consts = _f32(_ws(net, net[r + R_CONST]), 2)
+    slope = consts[0]
+    s = 0.0
+    for i in range(n):
+        s += x[i]
+    mean = s / n
+    s = 0.0
+    for i in range(n):
+        d = x[i] - mean
+        s += d * d
+    inv = 1.0 / math.sqrt(s / n + consts[1])
+    for i in range(n):
+        y = np.float32((x[i] - mean) * inv)
+        aux[i] = y
+        out[i] = y if y > 0 else y * slope
+    aux[n] = np.float32(inv)
+
+
+@_jit(f"void({_NET}, int64, int64)")
+def _leaky_forward(net: np.ndarray, base: int, r: int) -> None:
+    n = net[r + R_NIN]
+    x = _f32(_ws(net, base + net[r + R_IN]), n)
+    out = _f32(_ws(net, base + net[r + R_OUT]), n)
+    slope = _f32(_ws(net, net[r + R_CONST]), 2)[0]
+    for i in range(n):
+        v = x[i]
+        out[i] = v if v > 0 else v * slope
+
+
+@_jit(f"int64({_NET}, int64, float32[::1])")
+def _forward(net: np.ndarray, slot: int, x: np.ndarray) -> int:
+    """Forward pass of ``x`` into activation slot ``slot``; returns the slot's base offset."""
+    base = slot * net[H_SLOT]
+    n_in = net[H_NIN]
+    inp = _f32(_ws(net, base + net[H_IN]), n_in)
+    for i in range(n_in):
+        inp[i] = x[i]
+    for layer in range(net[H_NLAYERS]):
+        r = net[H_REC] + layer * RECORD
+        kind = net[r + R_KIND]
+        if kind == LINEAR:
+            _linear_forward(net, base, r)
+        elif kind == LN_LEAKY:
+            _layer_norm_leaky_forward(net, base, r)
+        elif kind == LEAKY:
+            _leaky_forward(net, base, r)
+        elif kind == CONV2D:
+            _conv_forward(net, base, r)
+    return base
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Phase 1: backward pass and norms of the new traces (only activation gradients and scratch are written)
+# ---------------------------------------------------------------------------------------------------------------
+@_jit("void(int64, int64, int64, int64, int64)")
+def _propagate_linear(w_a: int, d_a: int, gin_a: int, n_out: int, n_in: int) -> None:
+    """``gin += Wᵀ d``."""
+    d = _f32(d_a, n_out)
+    gin = _f32(gin_a, n_in)
+    for o in range(n_out):
+        do = d[o]
+        w = _f32(w_a + 4 * o * n_in, n_in)
+        for i in range(n_in):
+            gin[i] += do * w[i]
+
+
+@_jit(f"void({_NET}, int64, int64)", fastmath=_REDUCE)
+def _layer_norm_leaky_backward(net: np.ndarray, base: int, r: int) -> None:
+    """``gin += (1/σ)(g − mean(g) − y·mean(g·y))`` with ``g`` the gradient before the LeakyReLU."""
+    n = net[r + R_NIN]
+    grad = net[H_GRAD]
+    gout = _f32(_ws(net, grad + net[r + R_OUT]), n)
+    gin = _f32(_ws(net, grad + net[r + R_IN]), n)
+    aux = _f32(_ws(net, base + net[r + R_AUX]), n + 1)
+    slope = _f32(_ws(net, net[r + R_CONST]), 2)[0]
+    inv = aux[n]
+    sg = 0.0
+    sgy = 0.0
+    for i in range(n):
+        y = aux[i]
+        gy = gout[i] if y > 0 else gout[i] * slope
+        sg += gy
+        sgy += gy * y
+    mg = np.float32(sg / n)
+    mgy = np.float32(sgy / n)
+    for i in range(n):
+        y = aux[i]
+        gy = gout[i] if y > 0 else gout[i] * slope
+        gin[i] += inv * (gy - mg - y * mgy)
+
+
+@_jit(f"void({_NET}, int64, int64)")
+def _leaky_backward(net: np.ndarray, base: int, r: int) -> None:
+    n = net[r + R_NIN]
+    grad = net[H_GRAD]
+    x = _f32(_ws(net, base + net[r + R_IN]), n)
+    gout = _f32(_ws(net, grad + net[r + R_OUT]), n)
+    gin = _f32(_ws(net, grad + net[r + R_IN]), n)
+    slope = _f32(_ws(net, net[r + R_CONST]), 2)[0]
+    for i in range(n):
+        gin[i] += gout[i] if x[i] > 0 else gout[i] * slope
+
+
+@_jit(f"void({_NET})")
+def _zero_grad(net: np.ndarray) -> None:
+    _fill(_ws(net, net[H_GRAD]), np.float32(0.0), net[H_SLOT])
+
+
+@_jit(f"{_NORMS}({_NET}, int64, float32, float64, float64, float64, int64)")
+def _backward(
+    net: np.ndarray, base: int, decay: np.float32, delta: float, b2: float, eps_f: float, bcorr: int
+) -> tuple[float, float]:
+    """
+    Phase 1 for a network whose output gradient is already in the gradient region: backward pass through
+    all layers; returns ``(bound norm, trace norm)`` of the new traces (equal for ObGD).
+    """
+    beta2 = np.float32(b2)
+    om = np.float32((1.0 - b2) * delta * delta)
+    eps = np.float32(eps_f)
+    grad = net[H_GRAD]
+    one_a = _ws(net, net[H_CONST] + 1)
+    zero_a = _ws(net, net[H_CONST])
+    bound = 0.0
+    znorm = 0.0
+    for layer in range(net[H_NLAYERS] - 1, -1, -1):
+        r = net[H_REC] + layer * RECORD
+        kind = net[r + R_KIND]
+        if kind == LINEAR:
+            n_in = net[r + R_NIN]
+            n_out = net[r + R_NOUT]
+            x_a = _ws(net, base + net[r + R_IN])
+            d_a = _ws(net, grad + net[r + R_OUT])
+            row = net[r + R_W]
+            if net[r + R_GIN]:
+                _propagate_linear(_paddr(net, row, P_W), d_a, _ws(net, grad + net[r + R_IN]), n_out, n_in)
+            bu, bz = _param_norms(net, row, d_a, x_a, n_out, n_in, decay, beta2, om, eps, b2, bcorr)
+            bound += bu
+            znorm += bz
+            if net[r + R_B] >= 0:
+                bu, bz = _param_norms(net, net[r + R_B], one_a, d_a, 1, n_out, decay, beta2, om, eps, b2, bcorr)
+                bound += bu
+                znorm += bz
+        elif kind == LN_LEAKY:
+            if net[r + R_GIN]:
+                _layer_norm_leaky_backward(net, base, r)
+        elif kind == LEAKY:
+            if net[r + R_GIN]:
+                _leaky_backward(net, base, r)
+        elif kind == CONV2D:
+            _conv_gradients(net, base, r)
+            row = net[r + R_W]
+            n_w = _numel(net, row)
+            gw_a = _ws(net, net[r + R_SCR])
+            bu, bz = _param_norms(net, row, one_a, gw_a, 1, n_w, decay, beta2, om, eps, b2, bcorr)
+            bound += bu
+            znorm += bz
+            if net[r + R_B] >= 0:
+                gb_a = _ws(net, net[r + R_SCR] + n_w)
+                bu, bz = _param_norms(net, net[r + R_B], one_a, gb_a, 1, net[r + R_O], decay, beta2, om, eps, b2, bcorr)
+                bound += bu
+                znorm += bz
+        elif kind == FREE:
+            row = net[r + R_W]
+            z_a = _paddr(net, row, P_Z)
+            bu, bz = _param_norms(net, row, zero_a, z_a, 1, _numel(net, row), decay, beta2, om, eps, b2, bcorr)
+            bound += bu
+            znorm += bz
+    return bound, znorm
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Phase 2: write the new traces and update the weights
+# ---------------------------------------------------------------------------------------------------------------
+@_jit(f"void({_NET}, int64, float32, float32, boolean, float64, float64, float64, int64)")
+def _apply(
+    net: np.ndarray,
+    base: int,
+    decay: np.float32,
+    coef: np.float32,
+    reset: bool,
+    delta: float,
+    b2: float,
+    eps_f: float,
+    bcorr: int,
+) -> None:
+    """Phase 2 for a whole network, after :func:`_backward`; advances the Adaptive ObGD step counters."""
+    beta2 = np.float32(b2)
+    om = np.float32((1.0 - b2) * delta * delta)
+    eps = np.float32(eps_f)
+    grad = net[H_GRAD]
+    one_a = _ws(net, net[H_CONST] + 1)
+    zero_a = _ws(net, net[H_CONST])
+    for layer in range(net[H_NLAYERS]):
+        r = net[H_REC] + layer * RECORD
+        kind = net[r + R_KIND]
+        if kind == LINEAR:
+            n_in = net[r + R_NIN]
+            n_out = net[r + R_NOUT]
+            x_a = _ws(net, base + net[r + R_IN])
+            d_a = _ws(net, grad + net[r + R_OUT])
+            _param_apply(net, net[r + R_W], d_a, x_a, n_out, n_in, decay, coef, reset, beta2, om, eps, b2, bcorr)
+            if net[r + R_B] >= 0:
+                _param_apply(net, net[r + R_B], one_a, d_a, 1, n_out, decay, coef, reset, beta2, om, eps, b2, bcorr)
+        elif kind == CONV2D:
+            row = net[r + R_W]
+            n_w = _numel(net, row)
+            gw_a = _ws(net, net[r + R_SCR])
+            _param_apply(net, row, one_a, gw_a, 1, n_w, decay, coef, reset, beta2, om, eps, b2, bcorr)
+            if net[r + R_B] >= 0:
+                gb_a = _ws(net, net[r + R_SCR] + n_w)
+                n_b = net[r + R_O]
+                _param_apply(net, net[r + R_B], one_a, gb_a, 1, n_b, decay, coef, reset, beta2, om, eps, b2, bcorr)
+        elif kind == FREE:
+            row = net[r + R_W]
+            z_a = _paddr(net, row, P_Z)
+            n = _numel(net, row)
+            _param_apply(net, row, zero_a, z_a, 1, n, decay, coef, reset, beta2, om, eps, b2, bcorr)
+    if net[H_ADAPTIVE]:
+        for row in range(net[H_NPARAMS]):
+            s = carray(_f64_ptr(_paddr(net, row, P_STEP)), (1,))
+            s[0] += 1.0
+
+
+@_jit("float64(float64, float64, float64, float64)")
+def _scale(lr: float, kappa: float, delta: float, norm: float) -> float:
+    """ObGD's ``α_eff / α`` for the bound ``M = α κ max(|δ|, 1) norm``; NaN when ``M`` is not finite."""
+    bound = lr * kappa * max(abs(delta), 1.0) * norm
+    if not math.isfinite(bound):
+        return math.nan
+    return 1.0 / bound if bound > 1.0 else 1.0
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Entry points (explicit signatures: compiled, or loaded from numba's cache, when this module is imported)
+# ---------------------------------------------------------------------------------------------------------------
+@_jit("void(int64[::1], int64, float32[::1], float32[::1])")
+def net_forward(net: np.ndarray, slot: int, x: np.ndarray, out: np.ndarray) -> None:
+    """Forward pass of ``x`` into activation slot ``slot``; the network output is copied to ``out``."""
+    base = _forward(net, slot, x)
+    y = _f32(_ws(net, base + net[H_OUT]), net[H_NOUT])
+    for i in range(net[H_NOUT]):
+        out[i] = y[i]
+
+
+@_jit("int64(int64[::1], float32[::1], float64[::1], int64, float32[::1])")
+def ac_act(anet: np.ndarray, x: np.ndarray, noise: np.ndarray, dist: int, action: np.ndarray) -> int:
+    """
+    Actor forward pass into slot 0 and an action from the standard draws: Gaussian ``A = μ + σ·noise``
+    written to ``action``; softmax: the returned index (smallest ``a`` with ``noise[0] < Σ_{b≤a} p_b``,
+    clipped to ``n − 1``).
+    """
+    _forward(anet, 0, x)
+    n = anet[H_NOUT]
+    out = _f32(_ws(anet, anet[H_OUT]), n)
+    if dist == GAUSSIAN:
+        k = n // 2
+        for i in range(k):
+            action[i] = np.float32(out[i] + _softplus(out[k + i]) * noise[i])
+        return 0
+    m = -math.inf
+    for i in range(n):
+        m = max(m, float(out[i]))
+    s = 0.0
+    for i in range(n):
+        s += math.exp(out[i] - m)
+    u = noise[0]
+    c = 0.0
+    for i in range(n):
+        c += math.exp(out[i] - m) / s
+        if u < c:
+            return i
+    return n - 1
+
+
+@_jit("float64(int64[::1], int64, float32[::1], int64, float64)")
+def _actor_seed(anet: np.ndarray, dist: int, action_f: np.ndarray, action_i: int, coef_h: float) -> float:
+    """
+    Gradient of ``log π(A|S) + coef_h·H(π(·|S))`` with respect to the actor outputs in slot 0, written to the
+    gradient region (zeroed first); returns the entropy ``H``.
+    """
+    _zero_grad(anet)
+    n = anet[H_NOUT]
+    out = _f32(_ws(anet, anet[H_OUT]), n)
+    g = _f32(_ws(anet, anet[H_GRAD] + anet[H_OUT]), n)
+    if dist == GAUSSIAN:
+        k = n // 2
+        entropy = 0.0
+        for i in range(k):
+            mu = float(out[i])
+            pre = float(out[k + i])
+            sigma = _softplus(pre)
+            diff = float(action_f[i]) - mu
+            var = sigma * sigma
+            entropy += 0.5 + 0.5 * math.log(2.0 * math.pi) + math.log(sigma)
+            g[i] = np.float32(diff / var)
+            g_sigma = diff * diff / (var * sigma) - 1.0 / sigma + coef_h / sigma
+            g[k + i] = np.float32(g_sigma * _softplus_grad(pre))
+        return entropy
+    m = -math.inf
+    for i in range(n):
+        m = max(m, float(out[i]))
+    s = 0.0
+    for i in range(n):
+        s += math.exp(out[i] - m)
+    log_s = math.log(s)
+    entropy = 0.0
+    for i in range(n):
+        logp = out[i] - m - log_s
+        entropy -= math.exp(logp) * logp
+    for i in range(n):
+        logp = out[i] - m - log_s
+        p = math.exp(logp)
+        gi = -p - coef_h * p * (logp + entropy)
+        if i == action_i:
+            gi += 1.0
+        g[i] = np.float32(gi)
+    return entropy
+
+
+@_jit(
+    "int64(int64[::1], int64[::1], float32[::1], float32[::1], float32[::1], int64, int64, float64, float64, float64,"
+    " int64, int64, int64, float64, float64, float64, float64, float64, float64, float64, float64, int64, float64,"
+    " float64, int64, float64[::1])"
+)
+def ac_update(
+    anet: np.ndarray,
+    cnet: np.ndarray,
+    x: np.ndarray,
+    x_next: np.ndarray,
+    action_f: np.ndarray,
+    action_i: int,
+    dist: int,
+    reward: float,
+    gamma: float,
+    tau: float,
+    terminated: int,
+    reset: int,
+    actor_ready: int,
+    lr_a: float,
+    kappa_a: float,
+    decay_a: float,
+    lr_c: float,
+    kappa_c: float,
+    decay_c: float,
+    beta2_a: float,
+    eps_a: float,
+    bc_a: int,
+    beta2_c: float,
+    eps_c: float,
+    bc_c: int,
+    info: np.ndarray,
+) -> int:
+    """
+    One Stream AC(λ) step for the actor program ``anet`` and the critic program ``cnet`` (see
+    :class:`sb3_stream.fused.learners.FusedACLearner`); fills ``info`` and returns a status code.
+    ``actor_ready`` = 1 reuses the actor forward pass of ``x`` left in slot 0 by :func:`ac_act`.
+    """
+    cbase = _forward(cnet, 0, x)
+    v = float(_f32(_ws(cnet, cbase + cnet[H_OUT]), 1)[0])
+    v_next = 0.0
+    if not terminated:
+        nbase = _forward(cnet, 1, x_next)
+        v_next = float(_f32(_ws(cnet, nbase + cnet[H_OUT]), 1)[0])
+    delta = reward + gamma * v_next - v
+    info[I_DELTA] = delta
+    info[I_V] = v
+    info[I_V_NEXT] = v_next
+    info[I_SCALE_A] = 1.0
+    info[I_SCALE_C] = 1.0
+    if not actor_ready:
+        _forward(anet, 0, x)
+    sign = 1.0 if delta > 0 else (-1.0 if delta < 0 else 0.0)
+    info[I_ENTROPY] = _actor_seed(anet, dist, action_f, action_i, tau * sign)
+    if not math.isfinite(delta):
+        info[I_ZNORM_A] = math.nan
+        info[I_ZNORM_C] = math.nan
+        return BAD_DELTA
+    dec_a = np.float32(decay_a)
+    dec_c = np.float32(decay_c)
+    bound_a, znorm_a = _backward(anet, 0, dec_a, delta, beta2_a, eps_a, bc_a)
+    _zero_grad(cnet)
+    _f32(_ws(cnet, cnet[H_GRAD] + cnet[H_OUT]), 1)[0] = 1.0
+    bound_c, znorm_c = _backward(cnet, cbase, dec_c, delta, beta2_c, eps_c, bc_c)
+    scale_a = _scale(lr_a, kappa_a, delta, bound_a)
+    scale_c = _scale(lr_c, kappa_c, delta, bound_c)
+    info[I_SCALE_A] = scale_a
+    info[I_SCALE_C] = scale_c
+    info[I_BNORM_A] = bound_a
+    info[I_BNORM_C] = bound_c
+    info[I_ZNORM_A] = znorm_a
+    info[I_ZNORM_C] = znorm_c
+    if not (math.isfinite(scale_a) and math.isfinite(scale_c) and math.isfinite(znorm_a) and math.isfinite(znorm_c)):
+        return BAD_NORM
+    rs = reset != 0
+    _apply(anet, 0, dec_a, np.float32(lr_a * scale_a * delta), rs, delta, beta2_a, eps_a, bc_a)
+    _apply(cnet, cbase, dec_c, np.float32(lr_c * scale_c * delta), rs, delta, beta2_c, eps_c, bc_c)
+    return OK
+
+
+@_jit(
+    "int64(int64[::1], float32[::1], int64, int64, float64, int64, int64, float64, float64, float64, float64,"
+    " float64, int64, float64[::1])"
+)
+def value_update(
+    net: np.ndarray,
+    x: np.ndarray,
+    slot: int,
+    index: int,
+    target: float,
+    cut_trace: int,
+    reset: int,
+    lr: float,
+    kappa: float,
+    decay: float,
+    beta2: float,
+    eps: float,
+    bias_correction: int,
+    info: np.ndarray,
+) -> int:
+    """
+    One value-network step: ``δ = target − q̂(S, index)``; ``z ← γλz + ∇q̂(S, index)`` (the old trace
+    dropped when ``cut_trace``); ObGD / Adaptive ObGD; reset. ``slot`` ≥ 0 reuses the forward pass of
+    ``x`` cached in that slot by :func:`net_forward`; ``slot`` = -1 runs it (into slot 0).
+    Fills ``info`` (``I_DELTA``, ``I_SCALE_C``, ``I_BNORM_C``, ``I_ZNORM_C``, ``I_V``) and returns a status code.
+    """
+    base = _forward(net, 0, x) if slot < 0 else slot * net[H_SLOT]
+    q = float(_f32(_ws(net, base + net[H_OUT] + index), 1)[0])
+    delta = target - q
+    info[I_DELTA] = delta
+    info[I_V] = q
+    info[I_SCALE_C] = 1.0
+    if not math.isfinite(delta):
+        info[I_ZNORM_C] = math.nan
+        return BAD_DELTA
+    dec = np.float32(0.0) if cut_trace else np.float32(decay)
+    _zero_grad(net)
+    _f32(_ws(net, net[H_GRAD] + net[H_OUT] + index), 1)[0] = 1.0
+    bound, znorm = _backward(net, base, dec, delta, beta2, eps, bias_correction)
+    scale = _scale(lr, kappa, delta, bound)
+    info[I_SCALE_C] = scale
+    info[I_BNORM_C] = bound
+    info[I_ZNORM_C] = znorm
+    if not (math.isfinite(scale) and math.isfinite(znorm)):
+        return BAD_NORM
+    _apply(net, base, dec, np.float32(lr * scale * delta), reset != 0, delta, beta2, eps, bias_correction)
+    return OK

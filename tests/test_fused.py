@@ -1,0 +1,690 @@
+"""
+The fused numba learners against a direct autograd transcription of the stream-x updates (torch forward,
+``torch.autograd.grad``, then ``ObGD.step`` / ``AdaptiveObGD.step`` with ``p.grad`` set), over streams of
+random transitions with episode ends, trace cuts, both signs of δ and both branches of the ObGD bound.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+from gymnasium import spaces
+from torch import nn
+
+from sb3_stream.common.init import sparse_init_
+from sb3_stream.common.layers import LayerNormLeakyReLU, LeakyReLU
+from sb3_stream.common.optim import TRACE_KEY, AdaptiveObGD, ObGD, TraceAdam
+from sb3_stream.fused import network as fused_network
+from sb3_stream.fused.learners import (
+    FusedACLearner,
+    FusedValueLearner,
+    fused_available,
+    make_fused_ac_learner,
+    make_fused_value_learner,
+)
+from sb3_stream.fused.network import leaf_modules
+
+pytestmark = pytest.mark.skipif(not fused_available(), reason="numba is not installed")
+
+GAMMA = 0.99
+TAU = 0.01
+TOL = 1e-5
+N_STEPS = 1000
+
+
+@pytest.fixture(autouse=True)
+def _single_thread() -> None:
+    torch.set_num_threads(1)
+    torch.set_flush_denormal(True)
+    torch.manual_seed(0)  # SparseInit draws from the global generator
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Helpers
+# ---------------------------------------------------------------------------------------------------------------
+def _fresh_optimizer(optimizer: torch.optim.Optimizer) -> torch.optim.Optimizer:
+    """A new optimizer of the same type over the same parameters and group hyperparameters (empty state)."""
+    groups = [dict(g) for g in optimizer.param_groups]
+    return type(optimizer)(groups)
+
+
+def _lr_schedule(t: int, period: int = 100) -> float:
+    """Large steps (bound active) and tiny steps (bound inactive, also for Adaptive ObGD) in alternation."""
+    return 1.0 if (t // period) % 2 == 0 else 1e-7
+
+
+def _set_lr(optimizer: torch.optim.Optimizer, lr: float) -> None:
+    for group in optimizer.param_groups:
+        group["lr"] = lr
+
+
+def _max_diff(a: list[torch.Tensor], b: list[torch.Tensor]) -> float:
+    return max(float((x.detach() - y.detach()).abs().max()) for x, y in zip(a, b, strict=True))
+
+
+def _max_rel_diff(a: list[torch.Tensor], b: list[torch.Tensor]) -> float:
+    """Largest ``|x − y| / max(1, |y|)`` (second moments are squares of δz and can be large)."""
+    return max(float(((x - y).abs() / y.abs().clamp(min=1.0)).max()) for x, y in zip(a, b, strict=True))
+
+
+def _traces(optimizer: torch.optim.Optimizer, params: list[torch.Tensor]) -> list[torch.Tensor]:
+    return [optimizer.state[p][TRACE_KEY] for p in params]
+
+
+def _reward(rng: np.random.Generator) -> float:
+    return float(rng.standard_normal() * (10.0 if rng.random() < 0.1 else 0.3))
+
+
+def _ac_policy(action_space: spaces.Space, optimizer_class: type = ObGD, **optimizer_kwargs: Any) -> Any:
+    from sb3_stream.stream_ac.policies import StreamACPolicy
+
+    obs_space = spaces.Box(-np.inf, np.inf, (18,), np.float32)
+    return StreamACPolicy(
+        obs_space,
+        action_space,
+        lambda _: 1.0,
+        net_arch=dict(pi=[128, 128], vf=[128, 128]),
+        activation_fn=LayerNormLeakyReLU,
+        optimizer_class=optimizer_class,
+        optimizer_kwargs=optimizer_kwargs,
+    )
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Autograd transcriptions of the updates
+# ---------------------------------------------------------------------------------------------------------------
+class ReferenceAC:
+    """Stream AC(λ) by autograd: ``torch.autograd.grad`` of each network, then the optimizer's step."""
+
+    def __init__(self, policy: Any, continuous: bool) -> None:
+        self.policy = policy
+        self.optimizer = _fresh_optimizer(policy.optimizer)
+        self.continuous = continuous
+        self.actor_params = list(self.optimizer.param_groups[0]["params"])
+        self.critic_params = list(self.optimizer.param_groups[1]["params"])
+
+    def _actor(self, s: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        p = self.policy
+        h = p.mlp_extractor.policy_net(p.pi_features_extractor(s))
+        if self.continuous:
+            return p.action_net(h)[0], F.softplus(p.std_net(h))[0]
+        return (p.action_net(h)[0],)
+
+    def _critic(self, s: torch.Tensor) -> torch.Tensor:
+        p = self.policy
+        return p.value_net(p.mlp_extractor.value_net(p.vf_features_extractor(s)))[0, 0]
+
+    def act(self, obs: np.ndarray, noise: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            out = self._actor(torch.as_tensor(obs))
+            if self.continuous:
+                return (out[0] + out[1] * torch.as_tensor(noise)).numpy()
+            cdf = torch.softmax(out[0], 0).cumsum(0)
+            below = int((cdf <= float(noise[0])).sum())
+            return np.array(min(below, cdf.numel() - 1), dtype=np.int64)
+
+    def update(
+        self, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray, terminated: bool, reset: bool
+    ) -> tuple[float, float, float, float]:
+        s = torch.as_tensor(obs)
+        with torch.no_grad():
+            v_next = 0.0 if terminated else float(self._critic(torch.as_tensor(next_obs)))
+        v = self._critic(s)
+        delta = reward + GAMMA * v_next - float(v.detach())
+        out = self._actor(s)
+        if self.continuous:
+            dist: torch.distributions.Distribution = torch.distributions.Normal(out[0], out[1])
+            log_prob = dist.log_prob(torch.as_tensor(action)).sum()
+        else:
+            dist = torch.distributions.Categorical(logits=out[0])
+            log_prob = dist.log_prob(torch.as_tensor(int(action)))
+        entropy = dist.entropy().sum()
+        sign = float(np.sign(delta))
+        grads_a = torch.autograd.grad(log_prob + TAU * sign * entropy, self.actor_params)
+        grads_c = torch.autograd.grad(v, self.critic_params)
+        for p, g in zip(self.actor_params + self.critic_params, grads_a + grads_c, strict=True):
+            p.grad = g
+        self.optimizer.step(delta, reset=reset)
+        scales = self.optimizer.last_step_scale
+        return delta, float(entropy.detach()), scales[0], scales[1]
+
+
+class ReferenceValue:
+    """Value-network update by autograd: ``δ = target − q(S, a)``, cut, ``torch.autograd.grad``, step."""
+
+    def __init__(self, network: nn.Module, optimizer: torch.optim.Optimizer) -> None:
+        self.network = network
+        self.optimizer = optimizer
+        self.params = list(network.parameters())
+
+    def values(self, obs: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return self.network(torch.as_tensor(obs))[0].numpy()
+
+    def update(self, obs: np.ndarray, index: int, target: float, cut: bool, reset: bool) -> tuple[float, float]:
+        q = self.network(torch.as_tensor(obs))[0, index]
+        delta = target - float(q.detach())
+        if cut:
+            self.optimizer.reset_traces()
+        for p, g in zip(self.params, torch.autograd.grad(q, self.params), strict=True):
+            p.grad = g
+        self.optimizer.step(delta, reset=reset)
+        return delta, self.optimizer.last_step_scale[0]
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Networks
+# ---------------------------------------------------------------------------------------------------------------
+def _mlp(
+    n_in: int, n_out: int, hidden: tuple[int, ...] = (128, 128), act: type[nn.Module] = LayerNormLeakyReLU
+) -> nn.Module:
+    layers: list[nn.Module] = [nn.Flatten()]
+    for h in hidden:
+        layers += [nn.Linear(n_in, h), act()]
+        n_in = h
+    layers.append(nn.Linear(n_in, n_out))
+    return sparse_init_(nn.Sequential(*layers))
+
+
+def _minatar_q(n_channels: int = 4, n_actions: int = 3) -> nn.Module:
+    net = nn.Sequential(
+        nn.Sequential(nn.Conv2d(n_channels, 16, 3, stride=1), LayerNormLeakyReLU(3), nn.Flatten()),
+        nn.Linear(1024, 128),
+        LayerNormLeakyReLU(1),
+        nn.Linear(128, n_actions),
+    )
+    return sparse_init_(net)
+
+
+def _atari_q(n_actions: int = 4) -> nn.Module:
+    net = nn.Sequential(
+        nn.Conv2d(4, 32, 8, stride=5), LayerNormLeakyReLU(3),
+        nn.Conv2d(32, 64, 4, stride=3), LayerNormLeakyReLU(3),
+        nn.Conv2d(64, 64, 3, stride=2), LayerNormLeakyReLU(3),
+        nn.Flatten(), nn.Linear(256, 256), LayerNormLeakyReLU(1),
+        nn.Linear(256, 128), LayerNormLeakyReLU(1), nn.Linear(128, n_actions),
+    )  # fmt: skip
+    return sparse_init_(net)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Layout and parsing
+# ---------------------------------------------------------------------------------------------------------------
+def test_program_layout_matches_kernels() -> None:
+    from sb3_stream.fused import kernels
+
+    names = [
+        n for n in dir(fused_network) if n.isupper() and n.split("_")[0] in ("H", "R", "P", "HEADER", "RECORD", "PARAM")
+    ]
+    names += ["LINEAR", "LN_LEAKY", "LEAKY", "CONV2D", "FREE"]
+    assert len(names) > 30
+    for name in names:
+        assert getattr(fused_network, name) == getattr(kernels, name), name
+
+
+def test_leaf_modules_order() -> None:
+    net = _minatar_q()
+    kinds = [type(m).__name__ for m in leaf_modules(net)]
+    assert kinds == ["Conv2d", "LayerNormLeakyReLU", "Flatten", "Linear", "LayerNormLeakyReLU", "Linear"]
+    single = nn.Linear(2, 3)
+    assert leaf_modules(single) == [single]
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Stream AC
+# ---------------------------------------------------------------------------------------------------------------
+AC_CASES = [
+    ("gaussian", ObGD, {}, N_STEPS),
+    ("softmax", ObGD, {}, N_STEPS),
+    ("gaussian", AdaptiveObGD, {}, 400),
+    ("softmax", AdaptiveObGD, {"bias_correction": True}, 400),
+]
+
+
+@pytest.mark.parametrize(("dist", "optimizer_class", "optimizer_kwargs", "n_steps"), AC_CASES)
+def test_ac_matches_autograd(dist: str, optimizer_class: type, optimizer_kwargs: dict[str, Any], n_steps: int) -> None:
+    continuous = dist == "gaussian"
+    action_space = spaces.Box(-1, 1, (6,)) if continuous else spaces.Discrete(4)
+    policy = _ac_policy(action_space, optimizer_class, **optimizer_kwargs)
+    reference = ReferenceAC(copy.deepcopy(policy), continuous)
+    learner, reason = make_fused_ac_learner(policy, policy.optimizer, GAMMA, TAU)
+    assert isinstance(learner, FusedACLearner), reason
+    assert learner.compile_seconds >= 0.0
+
+    rng = np.random.default_rng(1)
+    obs = rng.standard_normal((1, 18)).astype(np.float32)
+    deltas, scales_a, scales_c = [], [], []
+    for t in range(n_steps):
+        for opt in (policy.optimizer, reference.optimizer):
+            _set_lr(opt, _lr_schedule(t, min(100, n_steps // 6)))
+        noise = rng.standard_normal(6).astype(np.float32) if continuous else rng.random(1)
+        action = learner.act(obs, noise)
+        ref_action = reference.act(obs, noise)
+        if continuous:
+            assert action.dtype == np.float32 and action.shape == (6,)
+            np.testing.assert_allclose(action, ref_action, atol=TOL)
+        else:
+            assert action.dtype == np.int64 and action.shape == ()
+            assert int(action) == int(ref_action)
+        next_obs = rng.standard_normal((1, 18)).astype(np.float32)
+        reward = _reward(rng)
+        end = rng.random() < 1 / 50 and t < n_steps - 1
+        terminated = end and rng.random() < 0.5
+        info = learner.update(obs, action, reward, next_obs, terminated, end)
+        delta, entropy, scale_a, scale_c = reference.update(obs, ref_action, reward, next_obs, terminated, end)
+        assert info.delta == pytest.approx(delta, rel=1e-4, abs=TOL)
+        assert info.entropy == pytest.approx(entropy, rel=1e-4, abs=TOL)
+        assert info.actor_scale == pytest.approx(scale_a, rel=1e-4)
+        assert info.critic_scale == pytest.approx(scale_c, rel=1e-4)
+        assert math.isfinite(info.trace_norm) and info.trace_norm > 0
+        deltas.append(delta)
+        scales_a.append(scale_a)
+        scales_c.append(scale_c)
+        obs = next_obs
+
+    params, ref_params = list(policy.parameters()), list(reference.policy.parameters())
+    assert _max_diff(params, ref_params) <= TOL
+    traces = _traces(policy.optimizer, params)
+    ref_traces = _traces(reference.optimizer, ref_params)
+    assert max(float(z.abs().max()) for z in traces) > 0  # the stream ends mid-episode
+    assert _max_diff(traces, ref_traces) <= TOL
+    if optimizer_class is AdaptiveObGD:
+        moments = [policy.optimizer.state[p]["second_moment"] for p in params]
+        ref_moments = [reference.optimizer.state[p]["second_moment"] for p in ref_params]
+        assert _max_rel_diff(moments, ref_moments) <= TOL
+        assert all(float(policy.optimizer.state[p]["step"]) == n_steps for p in params)
+    # δ of both signs, both ObGD branches for both networks
+    assert min(deltas) < 0 < max(deltas)
+    for scales in (scales_a, scales_c):
+        assert min(scales) < 1.0 and max(scales) == 1.0
+
+
+def test_ac_cnn_policy_matches_autograd() -> None:
+    policies = pytest.importorskip("sb3_stream.stream_ac.policies")
+    policy = policies.CnnPolicy(spaces.Box(0, 1, (4, 10, 10), np.float32), spaces.Discrete(3), lambda _: 1.0)
+    reference = ReferenceAC(copy.deepcopy(policy), continuous=False)
+    learner, reason = make_fused_ac_learner(policy, policy.optimizer, GAMMA, TAU)
+    assert learner is not None, reason
+    rng = np.random.default_rng(6)
+    obs = rng.standard_normal((1, 4, 10, 10)).astype(np.float32)
+    for t in range(150):
+        for opt in (policy.optimizer, reference.optimizer):
+            _set_lr(opt, _lr_schedule(t, 25))
+        noise = rng.random(1)
+        action = learner.act(obs, noise)
+        assert int(action) == int(reference.act(obs, noise))
+        next_obs = rng.standard_normal((1, 4, 10, 10)).astype(np.float32)
+        reward, end = _reward(rng), t % 50 == 49
+        info = learner.update(obs, action, reward, next_obs, False, end)
+        delta, _, scale_a, scale_c = reference.update(obs, action, reward, next_obs, False, end)
+        assert info.delta == pytest.approx(delta, rel=1e-4, abs=TOL)
+        assert (info.actor_scale, info.critic_scale) == pytest.approx((scale_a, scale_c), rel=1e-4)
+        obs = next_obs
+    params, ref_params = list(policy.parameters()), list(reference.policy.parameters())
+    assert _max_diff(params, ref_params) <= TOL
+    assert _max_diff(_traces(policy.optimizer, params), _traces(reference.optimizer, ref_params)) <= TOL
+
+
+def test_ac_matches_package_autograd_learner() -> None:
+    stream_ac = pytest.importorskip("sb3_stream.stream_ac.stream_ac")
+    policy = _ac_policy(spaces.Box(-1, 1, (6,)))
+    ref_policy = copy.deepcopy(policy)
+    ref_policy.optimizer = _fresh_optimizer(ref_policy.optimizer)
+    autograd = stream_ac.AutogradACLearner(ref_policy, GAMMA, TAU)
+    learner = FusedACLearner(policy, policy.optimizer, GAMMA, TAU)
+    rng = np.random.default_rng(2)
+    obs = rng.standard_normal((1, 18)).astype(np.float32)
+    for t in range(300):
+        noise = rng.standard_normal(6).astype(np.float32)
+        action = learner.act(obs, noise)
+        np.testing.assert_allclose(action, autograd.act(obs, noise), atol=TOL)
+        next_obs = rng.standard_normal((1, 18)).astype(np.float32)
+        reward, end = _reward(rng), t % 50 == 49
+        info = learner.update(obs, action, reward, next_obs, False, end)
+        ref_info = autograd.update(obs, action, reward, next_obs, False, end)
+        np.testing.assert_allclose(np.array(info), np.array(ref_info), rtol=1e-4, atol=TOL)
+        obs = next_obs
+    assert _max_diff(list(policy.parameters()), list(ref_policy.parameters())) <= TOL
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Value networks
+# ---------------------------------------------------------------------------------------------------------------
+def _min_abs_normalized(network: nn.Module, obs: np.ndarray) -> float:
+    """Smallest ``|y|`` fed to a LeakyReLU by the LayerNorms of ``network`` on ``obs`` (torch forward pass)."""
+    smallest = [math.inf]
+
+    def hook(module: nn.Module, inputs: tuple[torch.Tensor, ...], output: torch.Tensor) -> None:
+        x = inputs[0]
+        y = F.layer_norm(x, x.shape[-module.n_feature_dims :], eps=module.eps)
+        smallest[0] = min(smallest[0], float(y.abs().min()))
+
+    handles = [m.register_forward_hook(hook) for m in network.modules() if isinstance(m, LayerNormLeakyReLU)]
+    with torch.no_grad():
+        network(torch.as_tensor(obs))
+    for handle in handles:
+        handle.remove()
+    return smallest[0]
+
+
+def _copy_state(src: tuple[nn.Module, torch.optim.Optimizer], dst: tuple[nn.Module, torch.optim.Optimizer]) -> None:
+    """Copy weights and optimizer state of ``src`` into the tensors of ``dst`` (in place)."""
+    with torch.no_grad():
+        for p, q in zip(src[0].parameters(), dst[0].parameters(), strict=True):
+            q.copy_(p)
+            for key, value in src[1].state[p].items():
+                dst[1].state[q][key].copy_(value)
+
+
+def _run_value(
+    network: nn.Module,
+    obs_shape: tuple[int, ...],
+    n_out: int,
+    optimizer_class: type = ObGD,
+    n_steps: int = N_STEPS,
+    seed: int = 0,
+    kink_guard: bool = False,
+    **optimizer_kwargs: Any,
+) -> None:
+    """
+    Fused vs autograd on one value network. ``kink_guard``: on a step where a LayerNorm output is within 1e-5
+    of LeakyReLU's kink, the two float32 implementations may take different slopes there (a legitimate
+    difference of the gradient below that unit), so the fused state is re-synchronized after that step.
+    """
+    ref_net = copy.deepcopy(network)
+    optimizer = optimizer_class([{"params": list(network.parameters()), "kappa": 2.0}], **optimizer_kwargs)
+    ref_opt = optimizer_class([{"params": list(ref_net.parameters()), "kappa": 2.0}], **optimizer_kwargs)
+    learner, reason = make_fused_value_learner(network, optimizer, n_out, obs_shape)
+    assert isinstance(learner, FusedValueLearner), reason
+    reference = ReferenceValue(ref_net, ref_opt)
+    rng = np.random.default_rng(seed)
+    obs = rng.standard_normal((1, *obs_shape)).astype(np.float32)
+    deltas, scales, cuts = [], [], 0
+    for t in range(n_steps):
+        for opt in (optimizer, ref_opt):
+            _set_lr(opt, _lr_schedule(t, min(100, n_steps // 6)))
+        q = learner.values(obs)
+        q_ref = reference.values(obs)
+        assert q.dtype == np.float32 and q.shape == (n_out,)
+        np.testing.assert_allclose(q, q_ref, rtol=1e-5, atol=TOL)
+        greedy = int(np.argmax(q_ref))
+        index = int(rng.integers(n_out)) if rng.random() < 0.3 else greedy
+        cut = n_out > 1 and index != greedy
+        cuts += cut
+        next_obs = rng.standard_normal((1, *obs_shape)).astype(np.float32)
+        end = rng.random() < 1 / 50 and t < n_steps - 1
+        terminated = end and rng.random() < 0.5
+        np.testing.assert_allclose(learner.values(next_obs), reference.values(next_obs), rtol=1e-5, atol=TOL)
+        target = _reward(rng) + (0.0 if terminated else GAMMA * float(np.max(reference.values(next_obs))))
+        near_kink = kink_guard and _min_abs_normalized(ref_net, obs) < 1e-5
+        info = learner.update(obs, index, target, cut, end)
+        delta, scale = reference.update(obs, index, target, cut, end)
+        if near_kink:
+            _copy_state((ref_net, ref_opt), (network, optimizer))
+        assert info.delta == pytest.approx(delta, rel=1e-4, abs=TOL)
+        assert info.scale == pytest.approx(scale, rel=1e-4)
+        assert math.isfinite(info.trace_norm)
+        assert info.trace_norm == pytest.approx(ref_opt.last_trace_norm[0], rel=1e-4)
+        deltas.append(delta)
+        scales.append(scale)
+        obs = next_obs
+    params, ref_params = list(network.parameters()), list(ref_net.parameters())
+    assert _max_diff(params, ref_params) <= TOL
+    traces = _traces(optimizer, params)
+    assert max(float(z.abs().max()) for z in traces) > 0
+    assert _max_diff(traces, _traces(ref_opt, ref_params)) <= TOL
+    if optimizer_class is AdaptiveObGD:
+        moments = [optimizer.state[p]["second_moment"] for p in params]
+        assert _max_rel_diff(moments, [ref_opt.state[p]["second_moment"] for p in ref_params]) <= TOL
+    assert min(deltas) < 0 < max(deltas)
+    assert min(scales) < 1.0 and max(scales) == 1.0
+    if n_out > 1:
+        assert cuts > 0
+
+
+def test_mlp_q_matches_autograd() -> None:
+    _run_value(_mlp(4, 3), (4,), 3)
+
+
+def test_mlp_q_adaptive_matches_autograd() -> None:
+    # 18 inputs: with 4, SparseInit zeroes the whole first layer and its LayerNorm then runs on ε alone, where
+    # Adaptive ObGD's sign-like steps amplify float32 rounding (the traces drift apart by ~1e-4 in both directions)
+    _run_value(_mlp(18, 3), (18,), 3, AdaptiveObGD, n_steps=400, bias_correction=True)
+
+
+def test_mlp_q_leaky_relu_matches_autograd() -> None:
+    _run_value(_mlp(4, 2, (32, 32), LeakyReLU), (4,), 2, n_steps=400)
+
+
+def test_mlp_v_matches_autograd() -> None:
+    _run_value(_mlp(18, 1), (18,), 1)
+
+
+def test_minatar_q_matches_autograd() -> None:
+    _run_value(_minatar_q(), (4, 10, 10), 3)
+
+
+def test_minatar_q_adaptive_matches_autograd() -> None:
+    _run_value(_minatar_q(), (4, 10, 10), 3, AdaptiveObGD, n_steps=300)
+
+
+def test_atari_q_matches_autograd() -> None:
+    _run_value(_atari_q(), (4, 84, 84), 4, n_steps=60, kink_guard=True)
+
+
+def test_value_matches_package_autograd_learner() -> None:
+    learners = pytest.importorskip("sb3_stream.common.learners")
+    net = _minatar_q()
+    ref_net = copy.deepcopy(net)
+    optimizer = ObGD(net.parameters())
+    autograd = learners.AutogradValueLearner(ref_net, ObGD(ref_net.parameters()))
+    learner = FusedValueLearner(net, optimizer, 3)  # input shape inferred from the layers
+    rng = np.random.default_rng(3)
+    obs = rng.standard_normal((1, 4, 10, 10)).astype(np.float32)
+    for t in range(200):
+        q = learner.values(obs)
+        np.testing.assert_allclose(q, autograd.values(obs), rtol=1e-5, atol=TOL)
+        next_obs = rng.standard_normal((1, 4, 10, 10)).astype(np.float32)
+        target = _reward(rng) + GAMMA * float(np.max(autograd.values(next_obs)))
+        learner.values(next_obs)
+        index, cut, end = int(rng.integers(3)), bool(rng.random() < 0.1), t % 50 == 49
+        info = learner.update(obs, index, target, cut, end)
+        ref_info = autograd.update(obs, index, target, cut, end)
+        np.testing.assert_allclose(np.array(info), np.array(ref_info), rtol=1e-4, atol=TOL)
+        obs = next_obs
+    assert _max_diff(list(net.parameters()), list(ref_net.parameters())) <= TOL
+
+
+def test_extra_group_parameters_only_decay() -> None:
+    """A parameter of the optimizer group outside the network gets no gradient, exactly as with autograd."""
+    net = _mlp(18, 2, (32,))
+    extra = nn.Parameter(torch.randn(5))
+    ref_net, ref_extra = copy.deepcopy(net), copy.deepcopy(extra)
+    optimizer = ObGD([{"params": [*net.parameters(), extra]}])
+    ref_opt = ObGD([{"params": [*ref_net.parameters(), ref_extra]}])
+    optimizer.state[extra][TRACE_KEY] = torch.ones(5)
+    ref_opt.state[ref_extra][TRACE_KEY] = torch.ones(5)
+    learner = FusedValueLearner(net, optimizer, 2)
+    reference = ReferenceValue(ref_net, ref_opt)  # extra.grad stays None: ObGD only decays its trace
+    rng = np.random.default_rng(7)
+    for t in range(30):
+        obs = rng.standard_normal((1, 18)).astype(np.float32)
+        target, end = _reward(rng), t == 20
+        assert learner.update(obs, 1, target, False, end).scale == pytest.approx(
+            reference.update(obs, 1, target, False, end)[1]
+        )
+    assert _max_diff([extra, *net.parameters()], [ref_extra, *ref_net.parameters()]) <= TOL
+    assert _max_diff([optimizer.state[extra][TRACE_KEY]], [ref_opt.state[ref_extra][TRACE_KEY]]) <= TOL
+    assert float(extra.detach().sub(ref_extra.detach()).abs().max()) <= TOL
+
+
+def test_stream_q_policy_network_is_supported() -> None:
+    policies = pytest.importorskip("sb3_stream.stream_q.policies")
+    policy = policies.MinAtarPolicy(spaces.Box(0, 1, (4, 10, 10), np.float32), spaces.Discrete(3), lambda _: 1.0)
+    learner, reason = make_fused_value_learner(policy.q_net, policy.optimizer, 3)
+    assert learner is not None, reason
+    policy = policies.StreamQPolicy(spaces.Box(-1, 1, (4,), np.float32), spaces.Discrete(2), lambda _: 1.0)
+    learner, reason = make_fused_value_learner(policy.q_net, policy.optimizer, 2)
+    assert learner is not None, reason
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Unsupported models, divergence, optimizer state
+# ---------------------------------------------------------------------------------------------------------------
+def test_unsupported_networks_are_reported() -> None:
+    tanh = nn.Sequential(nn.Linear(4, 8), nn.Tanh(), nn.Linear(8, 2))
+    learner, reason = make_fused_value_learner(tanh, ObGD(tanh.parameters()), 2)
+    assert learner is None and "Tanh" in reason
+
+    net = _mlp(4, 2, (8,))
+    learner, reason = make_fused_value_learner(net, TraceAdam(net.parameters()), 2)
+    assert learner is None and "TraceAdam" in reason
+
+    double = _mlp(4, 2, (8,)).double()
+    learner, reason = make_fused_value_learner(double, ObGD(double.parameters()), 2)
+    assert learner is None and "float32" in reason
+
+    wrong_norm = nn.Sequential(nn.Conv2d(2, 3, 3), LayerNormLeakyReLU(1), nn.Flatten(), nn.Linear(3 * 3 * 3, 2))
+    learner, reason = make_fused_value_learner(wrong_norm, ObGD(wrong_norm.parameters()), 2, (2, 5, 5))
+    assert learner is None and "n_feature_dims" in reason
+
+    net = _mlp(4, 2, (8,))
+    learner, reason = make_fused_value_learner(net, ObGD(net.parameters()), 3)
+    assert learner is None and "expected (3,)" in reason
+
+    policy = _ac_policy(spaces.Discrete(3))
+    policy.mlp_extractor.policy_net[1] = nn.Tanh()
+    learner, reason = make_fused_ac_learner(policy, policy.optimizer, GAMMA, TAU)
+    assert learner is None and "Tanh" in reason
+
+
+def test_module_order_mismatch_is_caught() -> None:
+    class Reversed(nn.Module):
+        """Registers its layers in an order that differs from its forward pass."""
+
+        def __init__(self) -> None:
+            super().__init__()
+            self.head = nn.Linear(8, 8)
+            self.body = nn.Linear(8, 8)
+
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            return self.head(self.body(x))
+
+    net = Reversed()
+    learner, reason = make_fused_value_learner(net, ObGD(net.parameters()), 8)
+    assert learner is None and "differs" in reason
+
+
+def test_non_finite_updates_change_nothing() -> None:
+    net = _mlp(4, 2, (16,))
+    optimizer = ObGD(net.parameters())
+    learner = FusedValueLearner(net, optimizer, 2)
+    params = list(net.parameters())
+
+    def snapshot() -> list[torch.Tensor]:
+        return [t.detach().clone() for t in params + _traces(optimizer, params)]
+
+    obs = np.ones((1, 4), np.float32)
+    learner.update(obs, 0, 1.0, False, False)  # non-zero traces
+    before = snapshot()
+    info = learner.update(obs, 1, math.nan, True, True)  # a cut and a reset requested: still nothing may change
+    assert math.isnan(info.delta)
+    assert _max_diff(before, snapshot()) == 0.0
+    _set_lr(optimizer, 1e308)  # finite δ and trace, but the bound overflows
+    info = learner.update(obs, 0, 1e10, False, True)
+    assert math.isfinite(info.delta) and not math.isfinite(info.trace_norm)
+    assert _max_diff(before, snapshot()) == 0.0
+
+    policy = _ac_policy(spaces.Box(-1, 1, (6,)))
+    learner_ac = FusedACLearner(policy, policy.optimizer, GAMMA, TAU)
+    obs = np.zeros((1, 18), np.float32)
+    action = learner_ac.act(obs, np.zeros(6, np.float32))
+    before = [p.clone() for p in policy.parameters()]
+    info_ac = learner_ac.update(obs, action, math.inf, obs, False, False)
+    assert not math.isfinite(info_ac.delta)
+    assert _max_diff(before, list(policy.parameters())) == 0.0
+    assert all(float(z.abs().max()) == 0.0 for z in _traces(policy.optimizer, list(policy.parameters())))
+
+
+def test_traces_live_in_the_optimizer_state() -> None:
+    net = _minatar_q()
+    optimizer = ObGD(net.parameters())
+    assert len(optimizer.state) == 0
+    learner = FusedValueLearner(net, optimizer, 3, (4, 10, 10))
+    params = list(net.parameters())
+    assert all(TRACE_KEY in optimizer.state[p] for p in params)  # created like ObGD does
+    rng = np.random.default_rng(4)
+    for _ in range(5):
+        learner.update(rng.standard_normal((1, 4, 10, 10)).astype(np.float32), 1, 1.0, False, False)
+    saved = copy.deepcopy(optimizer.state_dict())
+    assert all(float(s[TRACE_KEY].abs().sum()) > 0 for s in saved["state"].values())
+    ref_net = copy.deepcopy(net)
+    ref_opt = ObGD(ref_net.parameters())
+    ref_opt.load_state_dict(copy.deepcopy(saved))  # load_state_dict keeps the tensors it is given
+    optimizer.reset_traces()  # in place: the learner keeps working on the same tensors
+    assert all(float(z.abs().sum()) == 0 for z in _traces(optimizer, params))
+    optimizer.load_state_dict(saved)  # new state tensors: the learner must follow them
+    obs = rng.standard_normal((1, 4, 10, 10)).astype(np.float32)
+    learner.update(obs, 2, 0.5, False, False)
+    ReferenceValue(ref_net, ref_opt).update(obs, 2, 0.5, False, False)
+    ref_params = list(ref_net.parameters())
+    assert _max_diff(params, ref_params) <= TOL
+    assert _max_diff(_traces(optimizer, params), _traces(ref_opt, ref_params)) <= TOL
+
+
+def test_forward_reuse_and_values_cache() -> None:
+    policy = _ac_policy(spaces.Discrete(3))
+    learner = FusedACLearner(policy, policy.optimizer, GAMMA, TAU)
+    reference = ReferenceAC(copy.deepcopy(policy), continuous=False)
+    rng = np.random.default_rng(5)
+    obs = rng.standard_normal((1, 18)).astype(np.float32)
+    for t in range(20):
+        action = learner.act(obs, rng.random(1))
+        next_obs = rng.standard_normal((1, 18)).astype(np.float32)
+        # the update of an observation that act() has not seen runs the actor forward pass itself
+        other = obs.copy() if t % 2 else obs
+        learner.update(other, action, 1.0, next_obs, False, False)
+        reference.update(obs, action, 1.0, next_obs, False, False)
+        obs = next_obs
+    assert _max_diff(list(policy.parameters()), list(reference.policy.parameters())) <= TOL
+
+    net = _mlp(4, 2, (16,))
+    learner_v = FusedValueLearner(net, ObGD(net.parameters()), 2)
+    a, b = np.ones((1, 4), np.float32), np.zeros((1, 4), np.float32)
+    qa, qb = learner_v.values(a), learner_v.values(b)
+    qa[:] = 123.0  # a returned array is a copy
+    np.testing.assert_allclose(learner_v.values(a), net(torch.as_tensor(a)).detach().numpy()[0], atol=TOL)
+    learner_v.update(a, 0, 5.0, False, False)
+    with torch.no_grad():
+        np.testing.assert_allclose(learner_v.values(b), net(torch.as_tensor(b)).numpy()[0], atol=TOL)
+    assert not np.allclose(learner_v.values(b), qb)
+
+
+def test_backend_is_unavailable_without_numba(tmp_path: Path) -> None:
+    code = (
+        "import sys; sys.modules['numba'] = None\n"
+        "import torch\n"
+        "from torch import nn\n"
+        "from sb3_stream.common.optim import ObGD\n"
+        "from sb3_stream.fused.learners import fused_available, make_fused_value_learner\n"
+        "net = nn.Sequential(nn.Linear(4, 2))\n"
+        "learner, reason = make_fused_value_learner(net, ObGD(net.parameters()), 2)\n"
+        "assert not fused_available() and learner is None and 'numba' in reason, reason\n"
+        "print('ok')\n"
+    )
+    root = str(Path(__file__).resolve().parents[1])
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]))
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path, env=env, timeout=120
+    )
+    assert out.returncode == 0 and "ok" in out.stdout, out.stderr
