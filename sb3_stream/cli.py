@@ -107,15 +107,15 @@ def main(argv: list[str] | None = None) -> None:
     elif command == "zoo":
         from sb3_stream.zoo import main as zoo_main
 
-        zoo_main(rest)
+        raise SystemExit(zoo_main(rest))
     elif command == "sweep":
         from sb3_stream.experiments.sweep import main as sweep_main
 
-        sweep_main(rest)
+        raise SystemExit(sweep_main(rest))
     else:
         from sb3_stream.experiments.plot import main as plot_main
 
-        plot_main(rest)
+        raise SystemExit(plot_main(rest))
 
 
 if __name__ == "__main__":

@@ -475,6 +475,10 @@ class StreamAlgorithm(BaseAlgorithm):
         Load a model saved with :meth:`save`. A raw environment passed as ``env`` is wrapped with the
         saved normalization statistics (so training and evaluation continue exactly).
         """
+        if custom_objects is not None and custom_objects.get("learning_rate") == 0.0:
+            # rl-zoo's enjoy passes a zero step size to disable training; stream optimizers require α > 0
+            # and prediction never uses it, so keep the saved step size
+            custom_objects = {k: v for k, v in custom_objects.items() if k not in ("learning_rate", "lr_schedule")}
         model = super().load(
             path, env=None, device=device, custom_objects=custom_objects, print_system_info=print_system_info, **kwargs
         )

@@ -63,7 +63,7 @@ class AutogradValueLearner(ValueLearner):
             if cached_obs is obs and cached_version == version:
                 return output
         with torch.enable_grad():
-            output = self.network(torch.as_tensor(obs, device=self.device))[0]
+            output = self.network(torch.as_tensor(obs, dtype=torch.float32, device=self.device))[0]
         self._cache.append((obs, version, output))
         if len(self._cache) > self.CACHE_SIZE:
             self._cache.pop(0)

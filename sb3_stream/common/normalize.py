@@ -327,11 +327,14 @@ class StreamNormalize(VecNormalize):
     def _process_obs(self, x: np.ndarray, elapsed: int, out: np.ndarray, where: str = "environment") -> None:
         """Update (if training) and normalize one observation into ``out``, then add the time feature."""
         rms = self.obs_rms
-        flat_out = out.reshape(-1)
+        flat_out = out if out.ndim == 1 else out.reshape(-1)
+        mean, p = rms.mean, rms.p
+        if mean.ndim != 1:
+            mean, p = mean.reshape(-1), p.reshape(-1)
         count = self._kernel(
-            np.ravel(x),
-            rms.mean.reshape(-1),
-            rms.p.reshape(-1),
+            x if x.ndim == 1 else x.reshape(-1),
+            mean,
+            p,
             rms.count,
             self.training and self.norm_obs,
             self.norm_obs,
@@ -373,7 +376,7 @@ class StreamNormalize(VecNormalize):
     def step_wait(self) -> VecEnvStepReturn:
         obs, rewards, dones, infos = self.venv.step_wait()
         assert isinstance(obs, np.ndarray), "StreamNormalize supports array observations only"
-        if self.check_inputs and not np.isfinite(rewards).all():
+        if self.check_inputs and not all(math.isfinite(r) for r in rewards.tolist()):
             check_finite(np.asarray(obs), rewards)
         self.old_obs = obs
         self.old_reward = rewards
@@ -399,9 +402,10 @@ class StreamNormalize(VecNormalize):
                 self.returns[i] = u
                 if self.training:
                     ret_rms.update_one(u)
-            scale = 1.0 / math.sqrt(float(ret_rms.var) + self.epsilon)
-            return out, (rewards * scale).astype(np.float32), dones, infos
-        return out, rewards.astype(np.float32), dones, infos
+            var_u = float(ret_rms.p) / (ret_rms.count - 1) if ret_rms.count >= 2 else 1.0
+            scale = 1.0 / math.sqrt(var_u + self.epsilon)
+            return out, np.asarray(rewards * scale, dtype=np.float32), dones, infos
+        return out, np.asarray(rewards, dtype=np.float32), dones, infos
 
     def reset(self) -> np.ndarray:  # type: ignore[override]
         obs = self.venv.reset()

@@ -12,12 +12,15 @@ building, like for the rest of the network.
 
 from __future__ import annotations
 
+import inspect
+from typing import Any
+
 import gymnasium as gym
 import torch
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
-from sb3_stream.common.layers import LayerNormLeakyReLU
+from sb3_stream.common.layers import LayerNormLeakyReLU, LeakyReLU
 
 #: Spatial size of MinAtar observations (10×10 grids).
 MINATAR_GRID_SIZE = 10
@@ -48,6 +51,20 @@ def _channels_first_shape(observation_space: gym.Space, name: str, expected: str
     return int(shape[0]), int(shape[1]), int(shape[2])
 
 
+def _activation(layer_norm: bool, n_feature_dims: int) -> nn.Module:
+    return LayerNormLeakyReLU(n_feature_dims=n_feature_dims) if layer_norm else LeakyReLU()
+
+
+def with_layer_norm_switch(
+    extractor_class: type[BaseFeaturesExtractor], kwargs: dict[str, Any] | None, layer_norm: bool
+) -> dict[str, Any]:
+    """``kwargs`` plus ``layer_norm`` for extractors that accept it (so the policy's switch reaches the CNN)."""
+    kwargs = dict(kwargs or {})
+    if "layer_norm" in inspect.signature(extractor_class.__init__).parameters:
+        kwargs.setdefault("layer_norm", layer_norm)
+    return kwargs
+
+
 class MinAtarCNN(BaseFeaturesExtractor):
     """
     The paper's MinAtar network body: ``Conv2d(C, 16, 3×3, stride 1) → LayerNorm(C×H×W) → LeakyReLU →
@@ -59,9 +76,12 @@ class MinAtarCNN(BaseFeaturesExtractor):
     :param features_dim: number of output features; must equal ``n_filters · 8 · 8`` (it is fixed by the
         convolution and only checked)
     :param n_filters: number of convolution filters (paper: 16)
+    :param layer_norm: LayerNorm before the LeakyReLU (``False``: plain LeakyReLU, the ablation)
     """
 
-    def __init__(self, observation_space: gym.Space, features_dim: int = 1024, n_filters: int = 16) -> None:
+    def __init__(
+        self, observation_space: gym.Space, features_dim: int = 1024, n_filters: int = 16, layer_norm: bool = True
+    ) -> None:
         n_channels, height, width = _channels_first_shape(observation_space, "MinAtarCNN", "(C, 10, 10)")
         if (height, width) != (MINATAR_GRID_SIZE, MINATAR_GRID_SIZE):
             hint = ""
@@ -84,7 +104,7 @@ class MinAtarCNN(BaseFeaturesExtractor):
         super().__init__(observation_space, features_dim)
         self.cnn = nn.Sequential(
             nn.Conv2d(n_channels, n_filters, kernel_size=kernel_size, stride=1),
-            LayerNormLeakyReLU(n_feature_dims=3),
+            _activation(layer_norm, n_feature_dims=3),
             nn.Flatten(),
         )
 
@@ -107,12 +127,13 @@ class AtariCNN(BaseFeaturesExtractor):
     :param observation_space: a ``Box`` of shape ``(C, H, W)``, channels first (``(4, 84, 84)`` from
         :func:`sb3_stream.envs.atari.make_atari_env`)
     :param features_dim: width of the linear layer after the convolutions (paper: 256)
+    :param layer_norm: LayerNorm before each LeakyReLU (``False``: plain LeakyReLU, the ablation)
     """
 
     #: ``(out_channels, kernel_size, stride)`` of the three convolutions
     CONV_LAYERS: tuple[tuple[int, int, int], ...] = ((32, 8, 5), (64, 4, 3), (64, 3, 2))
 
-    def __init__(self, observation_space: gym.Space, features_dim: int = 256) -> None:
+    def __init__(self, observation_space: gym.Space, features_dim: int = 256, layer_norm: bool = True) -> None:
         n_channels, height, width = _channels_first_shape(observation_space, "AtariCNN", "(C, H, W), e.g. (4, 84, 84)")
         if features_dim < 1:
             raise ValueError(f"Invalid features_dim={features_dim!r}: expected a positive integer")
@@ -131,10 +152,10 @@ class AtariCNN(BaseFeaturesExtractor):
         layers: list[nn.Module] = []
         in_channels = n_channels
         for out_channels, kernel_size, stride in self.CONV_LAYERS:
-            layers += [nn.Conv2d(in_channels, out_channels, kernel_size, stride), LayerNormLeakyReLU(n_feature_dims=3)]
+            layers += [nn.Conv2d(in_channels, out_channels, kernel_size, stride), _activation(layer_norm, 3)]
             in_channels = out_channels
         n_flatten = in_channels * size_h * size_w
-        layers += [nn.Flatten(), nn.Linear(n_flatten, features_dim), LayerNormLeakyReLU(n_feature_dims=1)]
+        layers += [nn.Flatten(), nn.Linear(n_flatten, features_dim), _activation(layer_norm, 1)]
         self.cnn = nn.Sequential(*layers)
 
     def forward(self, observations: torch.Tensor) -> torch.Tensor:

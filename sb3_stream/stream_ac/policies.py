@@ -17,6 +17,7 @@ from torch import nn
 from sb3_stream.common.init import lecun_init_, sparse_init_
 from sb3_stream.common.layers import LayerNormLeakyReLU, LeakyReLU
 from sb3_stream.common.optim import ObGD
+from sb3_stream.common.torch_layers import with_layer_norm_switch
 
 
 class SoftplusGaussianDistribution(DiagGaussianDistribution):
@@ -106,6 +107,9 @@ class StreamACPolicy(ActorCriticPolicy):
             activation_fn = LayerNormLeakyReLU if layer_norm else LeakyReLU
         if net_arch is None:
             net_arch = dict(pi=[128, 128], vf=[128, 128])
+        features_extractor_kwargs = with_layer_norm_switch(
+            features_extractor_class, features_extractor_kwargs, layer_norm
+        )
         super().__init__(
             observation_space,
             action_space,

@@ -18,6 +18,7 @@ from torch import nn
 from sb3_stream.common.init import lecun_init_, sparse_init_
 from sb3_stream.common.layers import LayerNormLeakyReLU, LeakyReLU
 from sb3_stream.common.optim import ObGD
+from sb3_stream.common.torch_layers import with_layer_norm_switch
 
 
 class StreamQPolicy(BasePolicy):
@@ -73,6 +74,9 @@ class StreamQPolicy(BasePolicy):
             n_outputs = int(action_space.n)
         if n_outputs < 1:
             raise ValueError(f"Invalid n_outputs={n_outputs!r}: expected a positive integer")
+        features_extractor_kwargs = with_layer_norm_switch(
+            features_extractor_class, features_extractor_kwargs, layer_norm
+        )
         super().__init__(
             observation_space,
             action_space,
@@ -128,8 +132,9 @@ class StreamQPolicy(BasePolicy):
         return data
 
     def q_values(self, obs: PyTorchObs) -> torch.Tensor:
-        """``q̂(S, ·)`` for a batch of (preprocessed) observations, shape ``(batch, n_outputs)``."""
-        return self.q_net(obs)
+        """``q̂(S, ·)`` for a batch of observations (cast to float), shape ``(batch, n_outputs)``."""
+        assert isinstance(obs, torch.Tensor)
+        return self.q_net(obs.float())
 
     def forward(self, obs: PyTorchObs, deterministic: bool = True) -> torch.Tensor:
         return self._predict(obs, deterministic=deterministic)
