@@ -128,6 +128,31 @@ def make_atari_env(
     _register_ale()
     env = gym.make(env_id, frameskip=1, repeat_action_probability=repeat_action_probability, **make_kwargs)
     env = Monitor(env, **(monitor_kwargs or {}))
+    return wrap_atari(env, noop_max, frame_skip, screen_size, frame_stack, terminal_on_life_loss, fire_on_reset)
+
+
+def wrap_atari(
+    env: gym.Env,
+    noop_max: int = 30,
+    frame_skip: int = 4,
+    screen_size: int = 84,
+    frame_stack: int = 4,
+    terminal_on_life_loss: bool = True,
+    fire_on_reset: bool = True,
+) -> gym.Env:
+    """
+    The preprocessing chain of :func:`make_atari_env` (steps 3–8 of the module docstring) applied to an
+    existing ALE env that repeats no frames itself (``frameskip=1``), usually already ``Monitor``-ed.
+
+    :param env: the raw (or ``Monitor``-ed) ALE env
+    :param noop_max: maximum number of no-op frames at the start of a game (0: none)
+    :param frame_skip: number of frames each action is repeated (max-pooled over the last 2; 1: none)
+    :param screen_size: side of the square grayscale frames
+    :param frame_stack: number of stacked frames
+    :param terminal_on_life_loss: end the agent's episode on every lost life
+    :param fire_on_reset: press ``FIRE`` on reset in games that need it to start
+    :return: the wrapped env
+    """
     if noop_max > 0:
         env = NoopResetEnv(env, noop_max=noop_max)
     if frame_skip > 1:

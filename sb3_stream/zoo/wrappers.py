@@ -11,14 +11,8 @@ innermost wrapper. MinAtar and DM Control only need observation wrappers that al
 from __future__ import annotations
 
 import gymnasium as gym
-from gymnasium.wrappers import FrameStackObservation, ReshapeObservation
-from stable_baselines3.common.atari_wrappers import (
-    EpisodicLifeEnv,
-    FireResetEnv,
-    MaxAndSkipEnv,
-    NoopResetEnv,
-    WarpFrame,
-)
+
+from sb3_stream.envs.atari import wrap_atari
 
 
 def stream_atari_wrapper(
@@ -54,14 +48,4 @@ def stream_atari_wrapper(
             f"stream_atari_wrapper repeats actions itself, but the ALE env already skips {inner_skip!r} frames: "
             "set env_kwargs: {frameskip: 1, repeat_action_probability: 0.0} for ALE/<Game>-v5 ids"
         )
-    if noop_max > 0:
-        env = NoopResetEnv(env, noop_max=noop_max)
-    if frame_skip > 1:
-        env = MaxAndSkipEnv(env, skip=frame_skip)
-    if terminal_on_life_loss:
-        env = EpisodicLifeEnv(env)
-    if fire_on_reset and "FIRE" in env.unwrapped.get_action_meanings():  # type: ignore[attr-defined]
-        env = FireResetEnv(env)
-    env = WarpFrame(env, width=screen_size, height=screen_size)
-    env = ReshapeObservation(env, (screen_size, screen_size))
-    return FrameStackObservation(env, stack_size=frame_stack)
+    return wrap_atari(env, noop_max, frame_skip, screen_size, frame_stack, terminal_on_life_loss, fire_on_reset)
