@@ -531,3 +531,32 @@ def test_improves_on_minatar_breakout() -> None:
     random_return = random_breakout_return(200, seed=0)
     returns = run_breakout(StreamQ, 50_000, seed=0)
     assert returns[-100:].mean() >= max(5.0 * random_return, 2.0), (returns[-100:].mean(), random_return)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_trace_cut_after_update_reproduces_the_official_ordering(backend: str) -> None:
+    """``trace_cut="after_update"``: a non-greedy step updates with the full trace, then zeroes it."""
+    model = StreamQ(
+        "MlpPolicy", "CartPole-v1", seed=1, backend=backend, policy_kwargs=SMALL_NET, trace_cut="after_update",
+        exploration_initial_eps=0.5, exploration_final_eps=0.5,
+    )  # fmt: skip
+    script = ["greedy", "greedy", "greedy", "other", "greedy", "same", "other", "greedy"] * 10
+    model.rng = ScriptedRng(model, script)  # type: ignore[assignment]
+    records = record_updates(model)
+    model.learn(len(script), log_interval=None)
+    decay = model.gamma * model.lamda
+    n_full_trace_updates = 0
+    for mode, rec in zip(script, records):
+        _, non_greedy = rec.action
+        assert non_greedy == (mode == "other")
+        if rec.done or non_greedy:
+            assert all(float(z.abs().sum()) == 0.0 for z in rec.z_after)
+            n_full_trace_updates += non_greedy and any(bool(z.abs().sum() > 0) for z in rec.z_before)
+        else:
+            net = rec.net_before
+            q = net(torch.as_tensor(rec.obs))[0, rec.action[0]]
+            grads = torch.autograd.grad(q, list(net.parameters()))
+            assert_tensors_close(rec.z_after, [decay * z + g for z, g in zip(rec.z_before, grads)])
+    assert n_full_trace_updates > 3
+    with pytest.raises(ValueError, match="trace_cut"):
+        StreamQ("MlpPolicy", "CartPole-v1", trace_cut="never")

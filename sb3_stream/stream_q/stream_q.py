@@ -77,6 +77,9 @@ class StreamQ(StreamAlgorithm):
     :param exploration_final_eps: ε after ``exploration_fraction`` of the steps of ``learn``
     :param exploration_fraction: fraction of the ``total_timesteps`` of ``learn`` over which ε decays
         linearly (paper: 0.05)
+    :param trace_cut: when a non-greedy action cuts the trace (Q(λ) only): ``"before_update"`` (the paper's
+        Alg. 8: zeroed before that step's gradient is added) or ``"after_update"`` (the official code: zeroed
+        after that step's update, so its δ still reaches the earlier pairs)
     :param optimizer: ``"ObGD"``, ``"AdaptiveObGD"``, ``"Adam"`` / ``"SGD"`` (classic ablations) or a class
     :param optimizer_kwargs: extra optimizer arguments
     :param layer_norm: LayerNorm before every hidden LeakyReLU
@@ -120,6 +123,7 @@ class StreamQ(StreamAlgorithm):
         exploration_initial_eps: float = 1.0,
         exploration_final_eps: float = 0.01,
         exploration_fraction: float = 0.05,
+        trace_cut: str = "before_update",
         optimizer: str | type[torch.optim.Optimizer] = "ObGD",
         optimizer_kwargs: dict[str, Any] | None = None,
         layer_norm: bool = True,
@@ -145,6 +149,9 @@ class StreamQ(StreamAlgorithm):
                 raise ValueError(f"Invalid {name}={value!r}: expected a probability in [0, 1]")
         if not (0.0 < exploration_fraction <= 1.0):
             raise ValueError(f"Invalid exploration_fraction={exploration_fraction!r}: expected a number in (0, 1]")
+        if trace_cut not in ("before_update", "after_update"):
+            raise ValueError(f"Invalid trace_cut={trace_cut!r}: expected 'before_update' or 'after_update'")
+        self.trace_cut = trace_cut
         self.kappa = kappa
         self.exploration_initial_eps = exploration_initial_eps
         self.exploration_final_eps = exploration_final_eps
@@ -246,8 +253,10 @@ class StreamQ(StreamAlgorithm):
     ) -> None:
         index, non_greedy = action
         target = reward if terminated else reward + self.gamma * self._next_value(next_obs, done)
-        cut = non_greedy and self.watkins_cut
-        info = self.learner.update(obs, index, target, cut_trace=cut, reset=done)
+        cut = non_greedy and self.watkins_cut  # Watkins: a non-greedy action ends the greedy return
+        cut_before = cut and self.trace_cut == "before_update"
+        cut_after = cut and self.trace_cut == "after_update"
+        info = self.learner.update(obs, index, target, cut_trace=cut_before, reset=done or cut_after)
         if not is_finite(info.delta, info.trace_norm):
             self._raise_divergence(info.delta, info.trace_norm)
         self._n_updates += 1
