@@ -137,6 +137,9 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=10_000, help="timed steps per stream measurement")
     parser.add_argument("--baseline-steps", type=int, default=3_000, help="timed steps per SB3 baseline")
     parser.add_argument("--warmup", type=int, default=1_000)
+    parser.add_argument(
+        "--repeats", type=int, default=3, help="interleaved repetitions of the stream / floor runs (medians reported)"
+    )
     parser.add_argument("--skip-baselines", action="store_true")
     parser.add_argument("--json", default="throughput.json")
     args = parser.parse_args()
@@ -144,9 +147,17 @@ def main() -> None:
     rows = []
     for label, algo, env_id, policy, baselines in CASES:
         row: dict[str, Any] = {"env": label, "algo": algo}
-        row["fused"] = stream_agent(algo, env_id, policy, "fused", args.steps, args.warmup)
-        row["autograd"] = stream_agent(algo, env_id, policy, "autograd", max(args.steps // 5, 1000), args.warmup)
-        row["env_floor"] = env_floor(algo, env_id, policy, args.steps)
+        # interleave the repetitions so that a slow phase of a shared machine hits every variant alike
+        reps: dict[str, list[dict[str, Any]]] = {"fused": [], "autograd": [], "env_floor": []}
+        for _ in range(args.repeats):
+            reps["fused"].append(stream_agent(algo, env_id, policy, "fused", args.steps, args.warmup))
+            reps["autograd"].append(
+                stream_agent(algo, env_id, policy, "autograd", max(args.steps // 5, 1000), args.warmup)
+            )
+            reps["env_floor"].append(env_floor(algo, env_id, policy, args.steps))
+        for key, runs in reps.items():
+            runs.sort(key=lambda r: r["steps_per_second"])
+            row[key] = {**runs[len(runs) // 2], "all_steps_per_second": [r["steps_per_second"] for r in runs]}
         if not args.skip_baselines:
             for name in baselines:
                 row[name] = sb3_baseline(name, env_id, args.baseline_steps)
@@ -159,7 +170,7 @@ def main() -> None:
     header = f"{'env':<22} {'algo':<9} {'fused':>8} {'autograd':>9} {'floor':>8} {'fused/auto':>10} {'step/floor':>10}"
     extra = sorted({k for r in rows for k in r if k in ("ppo", "sac", "dqn")})
     header += "".join(f" {name.upper():>8}" for name in extra)
-    print("\nsteps per second (one process, one thread)")
+    print(f"\nsteps per second (one process, one thread; medians of {args.repeats} interleaved repetitions)")
     print(header)
     for r in rows:
         line = (

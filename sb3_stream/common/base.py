@@ -405,8 +405,8 @@ class StreamAlgorithm(BaseAlgorithm):
             if not self._constant_lr:
                 self._update_learning_rate(self.policy.optimizer)
 
-            self._update_info_buffer(infos, dones)
-            if done:
+            if done:  # Monitor's "episode" info (and "is_success") only come with an episode end
+                self._update_info_buffer(infos, dones)
                 self._episode_num += 1
 
             callback.update_locals(locals())

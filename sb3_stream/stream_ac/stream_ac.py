@@ -220,7 +220,7 @@ class StreamAC(StreamAlgorithm):
         # A ~ π(·|S, θ): the learner maps standard draws to an (unclipped) action
         if self._continuous:
             action = self.learner.act(obs, self.rng.standard_normal(self._action_dim).astype(np.float32))
-            env_action = np.clip(action, self._action_low, self._action_high)[None]
+            env_action = np.minimum(np.maximum(action, self._action_low), self._action_high)[None]  # clip
             return action, env_action
         action = self.learner.act(obs, self.rng.random(1))
         return action, action[None]
