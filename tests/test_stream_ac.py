@@ -159,9 +159,9 @@ def test_termination_vs_truncation_is_passed_to_the_update(monkeypatch) -> None:
     calls = []
     original = AutogradACLearner.update
 
-    def spy(self, obs, action, reward, next_obs, terminated, reset):
+    def spy(self, obs, action, reward, next_obs, terminated, reset, next_act_obs=None):
         calls.append((next_obs.copy(), terminated, reset))
-        return original(self, obs, action, reward, next_obs, terminated, reset)
+        return original(self, obs, action, reward, next_obs, terminated, reset, next_act_obs)
 
     monkeypatch.setattr(AutogradACLearner, "update", spy)
     model.learn(60)

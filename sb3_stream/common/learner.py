@@ -14,7 +14,9 @@ Contract shared by all learners:
   fed the same draws choose the same actions.
 - ``reset=True`` zeros the traces *after* the update of that step (episode end).
 - An implementation may reuse the forward pass of an earlier call on the *same array object* as long
-  as no update happened in between (the algorithms never modify observation arrays in place).
+  as the weights did not change in between (the algorithms never modify observation arrays in place).
+  ``ACLearner.update`` is told the observation of the next ``act`` call, so that a learner can run
+  that forward pass with the new weights in the same call.
 """
 
 from __future__ import annotations
@@ -73,12 +75,23 @@ class ACLearner(ABC):
 
     @abstractmethod
     def update(
-        self, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray, terminated: bool, reset: bool
+        self,
+        obs: np.ndarray,
+        action: np.ndarray,
+        reward: float,
+        next_obs: np.ndarray,
+        terminated: bool,
+        reset: bool,
+        next_act_obs: np.ndarray | None = None,
     ) -> ACUpdateInfo:
         """
         One Stream AC(λ) step: ``δ = R + γ v̂(S′) − v̂(S)`` (``v̂(S′) = 0`` if ``terminated``),
         ``z_w ← γλ z_w + ∇v̂(S)``, ``z_θ ← γλ z_θ + ∇(log π(A|S) + τ sign(δ) H(π(·|S)))``, then ObGD on
         both networks with the same δ; traces zeroed afterwards if ``reset``.
+
+        ``next_act_obs`` is the observation the next :meth:`act` call will get (S′, or the first
+        observation of the next episode); a learner may run the actor's forward pass on it with the
+        new weights now. It changes no result.
 
         Must not change any weight when δ or a trace norm is not finite (the caller raises; traces may
         already hold this step's gradient).

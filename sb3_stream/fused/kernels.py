@@ -975,14 +975,13 @@ def net_forward(net: np.ndarray, slot: int, x: np.ndarray, out: np.ndarray) -> N
         out[i] = y[i]
 
 
-@_jit("int64(int64[::1], float32[::1], float64[::1], int64, float32[::1])")
-def ac_act(anet: np.ndarray, x: np.ndarray, noise: np.ndarray, dist: int, action: np.ndarray) -> int:
+@_jit("int64(int64[::1], float64[::1], int64, float32[::1])")
+def ac_sample(anet: np.ndarray, noise: np.ndarray, dist: int, action: np.ndarray) -> int:
     """
-    Actor forward pass into slot 0 and an action from the standard draws: Gaussian ``A = μ + σ·noise``
+    An action from the standard draws and the actor outputs already in slot 0: Gaussian ``A = μ + σ·noise``
     written to ``action``; softmax: the returned index (smallest ``a`` with ``noise[0] < Σ_{b≤a} p_b``,
     clipped to ``n − 1``).
     """
-    _forward(anet, 0, x)
     n = anet[H_NOUT]
     out = _f32(_ws(anet, anet[H_OUT]), n)
     if dist == GAUSSIAN:
@@ -1003,6 +1002,13 @@ def ac_act(anet: np.ndarray, x: np.ndarray, noise: np.ndarray, dist: int, action
         if u < c:
             return i
     return n - 1
+
+
+@_jit("int64(int64[::1], float32[::1], float64[::1], int64, float32[::1])")
+def ac_act(anet: np.ndarray, x: np.ndarray, noise: np.ndarray, dist: int, action: np.ndarray) -> int:
+    """Actor forward pass of ``x`` into slot 0, then :func:`ac_sample`."""
+    _forward(anet, 0, x)
+    return ac_sample(anet, noise, dist, action)
 
 
 @_jit("float64(int64[::1], int64, float32[::1], int64, float64)")
@@ -1052,7 +1058,7 @@ def _actor_seed(anet: np.ndarray, dist: int, action_f: np.ndarray, action_i: int
 
 @_jit(
     "int64(int64[::1], int64[::1], float32[::1], float32[::1], float32[::1], int64, int64, float64, float64, float64,"
-    " int64, int64, int64, float64, float64, float64, float64, float64, float64, float64, float64, int64, float64,"
+    " int64, int64, int64, float32[::1], float64, float64, float64, float64, float64, float64, float64, float64, int64, float64,"
     " float64, int64, float64[::1])"
 )
 def ac_update(
@@ -1069,6 +1075,7 @@ def ac_update(
     terminated: int,
     reset: int,
     actor_ready: int,
+    x_act: np.ndarray,
     lr_a: float,
     kappa_a: float,
     decay_a: float,
@@ -1086,7 +1093,9 @@ def ac_update(
     """
     One Stream AC(λ) step for the actor program ``anet`` and the critic program ``cnet`` (see
     :class:`sb3_stream.fused.learners.FusedACLearner`); fills ``info`` and returns a status code.
-    ``actor_ready`` = 1 reuses the actor forward pass of ``x`` left in slot 0 by :func:`ac_act`.
+    ``actor_ready`` = 1 reuses the actor forward pass of ``x`` left in slot 0 by :func:`ac_act` (or by the
+    previous update). After a successful update the actor forward pass of ``x_act`` (the next observation to
+    act on) with the new weights is left in slot 0 when ``x_act`` is not empty, ready for :func:`ac_sample`.
     """
     cbase = _forward(cnet, 0, x)
     v = float(_f32(_ws(cnet, cbase + cnet[H_OUT]), 1)[0])
@@ -1127,6 +1136,8 @@ def ac_update(
     rs = reset != 0
     _apply(anet, 0, dec_a, np.float32(lr_a * scale_a * delta), rs, delta, beta2_a, eps_a, bc_a)
     _apply(cnet, cbase, dec_c, np.float32(lr_c * scale_c * delta), rs, delta, beta2_c, eps_c, bc_c)
+    if x_act.shape[0] > 0:
+        _forward(anet, 0, x_act)
     return OK
 
 

@@ -293,9 +293,12 @@ class FusedACLearner(ACLearner):
     of a group get no gradient, as with autograd); hyperparameters (``lr``, ``gamma``, ``lamda``, ``kappa``,
     and ``beta2``, ``eps``, ``bias_correction`` for Adaptive ObGD) are read from the groups at every update.
 
-    :meth:`act` keeps the actor's forward pass; :meth:`update` on the *same observation array* reuses it
-    (the weights only change in :meth:`update`, which drops it; call :meth:`clear_cache` after changing
-    the weights otherwise). ``trace_norm`` is the sum of the groups' norms used in the bound (``‖z‖₁``,
+    The actor's forward pass of one observation is kept in the kernels' workspace: :meth:`act` leaves it for
+    :meth:`update` on the *same observation array*, and :meth:`update` computes it for ``next_act_obs`` with
+    the new weights in the same kernel call, so that the next :meth:`act` only samples. A kept pass is used
+    only while torch's version counters of the actor parameters are unchanged (``load_state_dict`` and other
+    in-place torch writes change them); call :meth:`clear_cache` after writing the weights in another way.
+    ``trace_norm`` is the sum of the groups' norms used in the bound (``‖z‖₁``,
     or ``‖u‖₁`` for Adaptive ObGD), as the optimizers report in ``last_trace_norm``.
 
     :param policy: an SB3 ``ActorCriticPolicy`` with separate actor and critic networks (``StreamACPolicy``)
@@ -380,7 +383,17 @@ class FusedACLearner(ACLearner):
         self._info = np.zeros(self._k.INFO, dtype=np.float64)
         self._action = np.zeros(self._action_dim if self._dist == self._k.GAUSSIAN else 1, dtype=np.float32)
         self._no_action = np.zeros(1, dtype=np.float32)
+        self._no_input = np.zeros(0, dtype=np.float32)
+        self._n_draws = self._action_dim if self._dist == self._k.GAUSSIAN else 1
+        self._actor_params = params_a
+        #: the observation whose actor forward pass is in the kernels' slot 0, and the actor's torch version
+        #: counters when it was computed
         self._act_obs: np.ndarray | None = None
+        self._versions: list[int] = []
+        #: the observation of the last act() call, when it used or computed the kept forward pass
+        self._checked_obs: np.ndarray | None = None
+        self._input_obs: np.ndarray | None = None
+        self._input_x = self._no_input
         if verify:
             self._verify()
 
@@ -399,14 +412,11 @@ class FusedACLearner(ACLearner):
         self._state = self.optimizer.state
         _bind_state(self._actor, self.optimizer, self._adaptive)
         _bind_state(self._critic, self.optimizer, self._adaptive)
-        self._act_obs = None
+        self.clear_cache()
 
     def clear_cache(self) -> None:
-        """Forget the actor forward pass kept by :meth:`act`."""
-        self._act_obs = None
-
-    def _record(self, group: int, scale: float, norm: float) -> None:
-        _record_step(self.optimizer, group, scale, norm)
+        """Forget the kept actor forward pass."""
+        self._act_obs = self._checked_obs = None
 
     def _verify(self) -> None:
         """Compare the fused forward passes with torch's on random observations."""
@@ -467,28 +477,55 @@ class FusedACLearner(ACLearner):
         if not ok:
             raise UnsupportedNetwork("the policy's action distribution differs from the fused heads")
 
-    def act(self, obs: np.ndarray, noise: np.ndarray) -> np.ndarray:
+    def _input(self, obs: np.ndarray) -> np.ndarray:
+        """The flat float32 input of ``obs``, converted once per observation object."""
+        if obs is self._input_obs:
+            return self._input_x
         x = _as_input(obs, self._in_size)
+        self._input_obs, self._input_x = obs, x
+        return x
+
+    def _actor_versions(self) -> list[int]:
+        """torch's version counters of the actor parameters (they change when torch writes the weights)."""
+        return [p._version for p in self._actor_params]
+
+    def act(self, obs: np.ndarray, noise: np.ndarray) -> np.ndarray:
         draws = np.asarray(noise, dtype=np.float64).reshape(-1)
-        if draws.shape[0] < (self._action_dim if self._dist == self._k.GAUSSIAN else 1):
-            raise ValueError(f"Expected {self._action_dim} standard draws, got shape {np.shape(noise)}")
-        index = self._k.ac_act(self._actor.net, x, draws, self._dist, self._action)
-        self._act_obs = obs
-        if self._dist == self._k.GAUSSIAN:
+        if draws.shape[0] < self._n_draws:
+            raise ValueError(f"Expected {self._n_draws} standard draws, got shape {np.shape(noise)}")
+        k = self._k
+        if obs is self._act_obs and self._actor_versions() == self._versions:
+            # the previous update left the forward pass of ``obs`` with the current weights in slot 0
+            index = k.ac_sample(self._actor.net, draws, self._dist, self._action)
+        else:
+            index = k.ac_act(self._actor.net, self._input(obs), draws, self._dist, self._action)
+            self._act_obs = obs
+            self._versions = self._actor_versions()
+        self._checked_obs = obs
+        if self._dist == k.GAUSSIAN:
             return self._action.copy()
         return np.array(index, dtype=np.int64)
 
     def update(
-        self, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray, terminated: bool, reset: bool
+        self,
+        obs: np.ndarray,
+        action: np.ndarray,
+        reward: float,
+        next_obs: np.ndarray,
+        terminated: bool,
+        reset: bool,
+        next_act_obs: np.ndarray | None = None,
     ) -> ACUpdateInfo:
         k = self._k
         opt = self.optimizer
         if opt.state is not self._state:  # load_state_dict replaced the state tensors
             self._bind()
-        ready = 1 if obs is self._act_obs else 0
-        self._act_obs = None
-        x = _as_input(obs, self._in_size)
-        x_next = x if terminated else _as_input(next_obs, self._in_size)
+        # reuse the actor forward pass of ``obs`` if act() just checked it
+        ready = 1 if obs is self._checked_obs and obs is self._act_obs else 0
+        self._act_obs = self._checked_obs = None
+        x = self._input(obs)
+        x_next = x if terminated else self._input(next_obs)
+        x_act = self._no_input if next_act_obs is None else self._input(next_act_obs)
         if self._dist == k.GAUSSIAN:
             action_f = _as_input(np.asarray(action), self._action_dim)
             action_i = 0
@@ -508,7 +545,7 @@ class FusedACLearner(ACLearner):
             c_a = c_c = 0
         status = k.ac_update(
             self._actor.net, self._critic.net, x, x_next, action_f, action_i, self._dist,
-            float(reward), self.gamma, self.entropy_coef, int(bool(terminated)), int(bool(reset)), ready,
+            float(reward), self.gamma, self.entropy_coef, int(bool(terminated)), int(bool(reset)), ready, x_act,
             float(ga["lr"]), float(ga["kappa"]), float(ga["gamma"] * ga["lamda"]),
             float(gc["lr"]), float(gc["kappa"]), float(gc["gamma"] * gc["lamda"]),
             b_a, e_a, c_a, b_c, e_c, c_c, self._info,
@@ -519,11 +556,15 @@ class FusedACLearner(ACLearner):
             return ACUpdateInfo(delta, entropy, math.nan, math.nan, math.nan)
         scale_a, scale_c = info[k.I_SCALE_A], info[k.I_SCALE_C]
         norm_a, norm_c = info[k.I_BNORM_A], info[k.I_BNORM_C]
-        self._record(self._group_a, scale_a, norm_a)
-        self._record(self._group_c, scale_c, norm_c)
+        scales, norms = opt.last_step_scale, opt.last_trace_norm  # type: ignore[attr-defined]
+        scales[self._group_a], norms[self._group_a] = scale_a, norm_a
+        scales[self._group_c], norms[self._group_c] = scale_c, norm_c
         trace_norm = norm_a + norm_c
-        if status != k.OK and math.isfinite(trace_norm):
-            trace_norm = math.inf  # a bound overflowed: report the divergence
+        if status != k.OK:
+            if math.isfinite(trace_norm):
+                trace_norm = math.inf  # a bound overflowed: report the divergence
+        elif next_act_obs is not None:
+            self._act_obs = next_act_obs  # its actor forward pass, with the new weights, is in slot 0
         return ACUpdateInfo(delta, entropy, scale_a, scale_c, trace_norm)
 
 

@@ -55,7 +55,14 @@ class AutogradACLearner(ACLearner):
             return np.array(min(index, cdf.numel() - 1), dtype=np.int64)
 
     def update(
-        self, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray, terminated: bool, reset: bool
+        self,
+        obs: np.ndarray,
+        action: np.ndarray,
+        reward: float,
+        next_obs: np.ndarray,
+        terminated: bool,
+        reset: bool,
+        next_act_obs: np.ndarray | None = None,
     ) -> ACUpdateInfo:
         policy, S = self.policy, self._tensor(obs)
         with torch.no_grad():
@@ -235,7 +242,7 @@ class StreamAC(StreamAlgorithm):
         done: bool,
         new_obs: np.ndarray,
     ) -> None:
-        info = self.learner.update(obs, action, reward, next_obs, terminated, reset=done)
+        info = self.learner.update(obs, action, reward, next_obs, terminated, reset=done, next_act_obs=new_obs)
         if not is_finite(info.delta, info.trace_norm):
             self._raise_divergence(info.delta, info.trace_norm)
         self._n_updates += 1
