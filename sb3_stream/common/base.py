@@ -26,6 +26,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import ConvertCallback
 from stable_baselines3.common.env_util import is_wrapped
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.policies import BasePolicy
@@ -45,19 +46,43 @@ BACKENDS = ("auto", "fused", "autograd")
 
 
 class StepStatistics:
-    """Sums of per-update quantities between two ``dump_logs`` calls (cheap to update every step)."""
+    """
+    Means of per-update quantities between two ``dump_logs`` calls, cheap to feed every step: rows of
+    values for a fixed tuple of keys are appended and folded into sums every ``fold_every`` rows.
+    """
 
-    def __init__(self) -> None:
+    def __init__(self, fold_every: int = 1024) -> None:
         self.sums: dict[str, float] = {}
         self.count = 0
+        self.fold_every = fold_every
+        self._keys: tuple[str, ...] = ()
+        self._rows: list[tuple[float, ...]] = []
 
     def add(self, **values: float) -> None:
-        self.count += 1
-        sums = self.sums
-        for key, value in values.items():
-            sums[key] = sums.get(key, 0.0) + value
+        """Add one row given as keyword arguments."""
+        self.add_row(tuple(values), tuple(values.values()))
+
+    def add_row(self, keys: tuple[str, ...], values: tuple[float, ...]) -> None:
+        """Add one row: ``values[i]`` for ``keys[i]`` (fastest with the same ``keys`` object every step)."""
+        if keys is not self._keys and keys != self._keys:
+            self._fold()
+            self._keys = keys
+        rows = self._rows
+        rows.append(values)
+        if len(rows) >= self.fold_every:
+            self._fold()
+
+    def _fold(self) -> None:
+        rows = self._rows
+        if rows:
+            sums = self.sums
+            for key, column in zip(self._keys, zip(*rows, strict=True), strict=True):
+                sums[key] = sums.get(key, 0.0) + math.fsum(column)
+            self.count += len(rows)
+            self._rows = []
 
     def means(self) -> dict[str, float]:
+        self._fold()
         if self.count == 0:
             return {}
         return {key: value / self.count for key, value in self.sums.items()}
@@ -65,6 +90,7 @@ class StepStatistics:
     def clear(self) -> None:
         self.sums = {}
         self.count = 0
+        self._rows = []
 
 
 class StreamAlgorithm(BaseAlgorithm):
@@ -383,6 +409,8 @@ class StreamAlgorithm(BaseAlgorithm):
         env = self.env
         assert env is not None
         check_inputs = not isinstance(self._vec_normalize_env, StreamNormalize)
+        # learn(callback=None) without a progress bar: nothing observes the per-step callback calls
+        idle_callback = isinstance(callback, ConvertCallback) and callback.callback is None
         while self.num_timesteps < total_timesteps:
             obs = self._last_obs
             # ``actions`` is what callbacks see (as in SB3): the batch sent to the environment
@@ -409,9 +437,10 @@ class StreamAlgorithm(BaseAlgorithm):
                 self._update_info_buffer(infos, dones)
                 self._episode_num += 1
 
-            callback.update_locals(locals())
-            if not callback.on_step():
-                break
+            if not idle_callback:
+                callback.update_locals(locals())
+                if not callback.on_step():
+                    break
             if done and log_interval is not None and self._episode_num % log_interval == 0:
                 self.dump_logs()
 
@@ -499,4 +528,4 @@ def sign(x: float) -> float:
 
 def is_finite(*values: float) -> bool:
     """True when every value is a finite float."""
-    return all(math.isfinite(v) for v in values)
+    return all(map(math.isfinite, values))

@@ -58,8 +58,9 @@ class ACLearner(ABC):
     Per-step math of Stream AC(λ) (Algorithm 7) for one policy (actor π_θ and critic v̂_w).
 
     Action sampling from standard draws: for a Gaussian policy ``A = μ(S) + σ(S)·ε`` with
-    ``ε ~ N(0, I)`` of shape ``(action_dim,)``; for a softmax policy ``A`` is the smallest index ``a``
-    with ``u < Σ_{b≤a} π(b|S)`` for one ``u ~ U[0, 1)`` (shape ``(1,)``), clipped to ``n − 1``.
+    ``ε ~ N(0, I)`` of shape ``(action_dim,)``, rounded to float32 (the policy's precision); for a
+    softmax policy ``A`` is the smallest index ``a`` with ``u < Σ_{b≤a} π(b|S)`` for one ``u ~ U[0, 1)``
+    (shape ``(1,)``), clipped to ``n − 1``.
     """
 
     #: short name of the implementation, logged at the start of training
@@ -72,6 +73,18 @@ class ACLearner(ABC):
 
         :return: the action, float32 of shape ``(action_dim,)`` (Gaussian) or int64 of shape ``()``
         """
+
+    def act_clipped(
+        self, obs: np.ndarray, noise: np.ndarray, low: np.ndarray, high: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """
+        :meth:`act` for a Gaussian policy, plus the action clipped to ``[low, high]`` for the environment.
+
+        :return: the unclipped action (shape ``(action_dim,)``, what the update needs) and a new array of
+            shape ``(1, action_dim)`` with the clipped action (a NaN stays NaN)
+        """
+        action = self.act(obs, noise)
+        return action, np.minimum(np.maximum(action, low), high)[None]
 
     @abstractmethod
     def update(

@@ -113,6 +113,20 @@ OK = 0
 BAD_DELTA = 1
 BAD_NORM = 2
 
+#: layout of the float64 hyperparameter array of ac_update: γ, τ, then one block per network (actor at HP_A,
+#: critic at HP_C) of α, κ, γλ and, for Adaptive ObGD, β₂, ε, bias correction (1.0 / 0.0)
+HP_GAMMA = 0
+HP_TAU = 1
+HP_A = 2
+HP_C = 8
+HP_LR = 0
+HP_KAPPA = 1
+HP_DECAY = 2
+HP_BETA2 = 3
+HP_EPS = 4
+HP_BC = 5
+AC_HP = 14
+
 #: layout of the float64 info array written by the update kernels
 I_DELTA = 0
 I_ENTROPY = 1
@@ -975,19 +989,36 @@ def net_forward(net: np.ndarray, slot: int, x: np.ndarray, out: np.ndarray) -> N
         out[i] = y[i]
 
 
-@_jit("int64(int64[::1], float64[::1], int64, float32[::1])")
-def ac_sample(anet: np.ndarray, noise: np.ndarray, dist: int, action: np.ndarray) -> int:
+@_jit("int64(int64[::1], float64[::1], int64, float32[::1], float32[::1], float32[::1], float32[:, ::1])")
+def ac_sample(
+    anet: np.ndarray,
+    noise: np.ndarray,
+    dist: int,
+    action: np.ndarray,
+    low: np.ndarray,
+    high: np.ndarray,
+    env_action: np.ndarray,
+) -> int:
     """
-    An action from the standard draws and the actor outputs already in slot 0: Gaussian ``A = μ + σ·noise``
-    written to ``action``; softmax: the returned index (smallest ``a`` with ``noise[0] < Σ_{b≤a} p_b``,
-    clipped to ``n − 1``).
+    An action from the standard draws and the actor outputs already in slot 0. Gaussian: ``A = μ + σ·ε``
+    with the draws rounded to float32, written to ``action``, and, when ``env_action`` (shape ``(1, n)``) is
+    not empty, ``A`` clipped to ``[low, high]`` written to it (NaN stays NaN). Softmax: the returned index
+    (smallest ``a`` with ``noise[0] < Σ_{b≤a} p_b``, clipped to ``n − 1``).
     """
     n = anet[H_NOUT]
     out = _f32(_ws(anet, anet[H_OUT]), n)
     if dist == GAUSSIAN:
         k = n // 2
+        clip = env_action.shape[1] > 0
         for i in range(k):
-            action[i] = np.float32(out[i] + _softplus(out[k + i]) * noise[i])
+            a = np.float32(out[i] + _softplus(out[k + i]) * float(np.float32(noise[i])))
+            action[i] = a
+            if clip:
+                if a < low[i]:
+                    a = low[i]
+                elif a > high[i]:
+                    a = high[i]
+                env_action[0, i] = a
         return 0
     m = -math.inf
     for i in range(n):
@@ -1004,11 +1035,20 @@ def ac_sample(anet: np.ndarray, noise: np.ndarray, dist: int, action: np.ndarray
     return n - 1
 
 
-@_jit("int64(int64[::1], float32[::1], float64[::1], int64, float32[::1])")
-def ac_act(anet: np.ndarray, x: np.ndarray, noise: np.ndarray, dist: int, action: np.ndarray) -> int:
+@_jit("int64(int64[::1], float32[::1], float64[::1], int64, float32[::1], float32[::1], float32[::1], float32[:, ::1])")
+def ac_act(
+    anet: np.ndarray,
+    x: np.ndarray,
+    noise: np.ndarray,
+    dist: int,
+    action: np.ndarray,
+    low: np.ndarray,
+    high: np.ndarray,
+    env_action: np.ndarray,
+) -> int:
     """Actor forward pass of ``x`` into slot 0, then :func:`ac_sample`."""
     _forward(anet, 0, x)
-    return ac_sample(anet, noise, dist, action)
+    return ac_sample(anet, noise, dist, action, low, high, env_action)
 
 
 @_jit("float64(int64[::1], int64, float32[::1], int64, float64)")
@@ -1057,46 +1097,47 @@ def _actor_seed(anet: np.ndarray, dist: int, action_f: np.ndarray, action_i: int
 
 
 @_jit(
-    "int64(int64[::1], int64[::1], float32[::1], float32[::1], float32[::1], int64, int64, float64, float64, float64,"
-    " int64, int64, int64, float32[::1], float64, float64, float64, float64, float64, float64, float64, float64, int64, float64,"
-    " float64, int64, float64[::1])"
+    "int64(int64[::1], int64[::1], float32[::1], float32[::1], float32[::1], float32[::1], int64, int64, float64,"
+    " int64, int64, int64, float64[::1], float64[::1])"
 )
 def ac_update(
     anet: np.ndarray,
     cnet: np.ndarray,
     x: np.ndarray,
     x_next: np.ndarray,
+    x_act: np.ndarray,
     action_f: np.ndarray,
     action_i: int,
     dist: int,
     reward: float,
-    gamma: float,
-    tau: float,
     terminated: int,
     reset: int,
     actor_ready: int,
-    x_act: np.ndarray,
-    lr_a: float,
-    kappa_a: float,
-    decay_a: float,
-    lr_c: float,
-    kappa_c: float,
-    decay_c: float,
-    beta2_a: float,
-    eps_a: float,
-    bc_a: int,
-    beta2_c: float,
-    eps_c: float,
-    bc_c: int,
+    hp: np.ndarray,
     info: np.ndarray,
 ) -> int:
     """
     One Stream AC(λ) step for the actor program ``anet`` and the critic program ``cnet`` (see
-    :class:`sb3_stream.fused.learners.FusedACLearner`); fills ``info`` and returns a status code.
+    :class:`sb3_stream.fused.learners.FusedACLearner`) with the hyperparameters ``hp`` (layout ``HP_*``);
+    fills ``info`` and returns a status code.
     ``actor_ready`` = 1 reuses the actor forward pass of ``x`` left in slot 0 by :func:`ac_act` (or by the
     previous update). After a successful update the actor forward pass of ``x_act`` (the next observation to
     act on) with the new weights is left in slot 0 when ``x_act`` is not empty, ready for :func:`ac_sample`.
     """
+    gamma = hp[HP_GAMMA]
+    tau = hp[HP_TAU]
+    lr_a = hp[HP_A + HP_LR]
+    kappa_a = hp[HP_A + HP_KAPPA]
+    decay_a = hp[HP_A + HP_DECAY]
+    beta2_a = hp[HP_A + HP_BETA2]
+    eps_a = hp[HP_A + HP_EPS]
+    bc_a = int(hp[HP_A + HP_BC])
+    lr_c = hp[HP_C + HP_LR]
+    kappa_c = hp[HP_C + HP_KAPPA]
+    decay_c = hp[HP_C + HP_DECAY]
+    beta2_c = hp[HP_C + HP_BETA2]
+    eps_c = hp[HP_C + HP_EPS]
+    bc_c = int(hp[HP_C + HP_BC])
     cbase = _forward(cnet, 0, x)
     v = float(_f32(_ws(cnet, cbase + cnet[H_OUT]), 1)[0])
     v_next = 0.0

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import importlib
 import math
+import operator
 import time
 from types import ModuleType
 from typing import Any, ClassVar
@@ -59,6 +60,8 @@ __all__ = [
 VERIFY_TOLERANCE = 1e-5
 
 _F32 = np.dtype(np.float32)
+_F64 = np.dtype(np.float64)
+_VERSION = operator.attrgetter("_version")
 _KERNELS: ModuleType | None = None
 _KERNEL_ERROR: str | None = None
 _COMPILE_SECONDS = 0.0
@@ -380,16 +383,31 @@ class FusedACLearner(ACLearner):
         self._actor = Program.build(trunk_a, heads, extra_a, self._in_size)
         self._critic = Program.build(trunk_c, [], extra_c, self._in_size)
         self._bind()
-        self._info = np.zeros(self._k.INFO, dtype=np.float64)
+        k = self._k
+        # update() unpacks the first six info fields in this order
+        assert tuple(range(6)) == (k.I_DELTA, k.I_ENTROPY, k.I_SCALE_A, k.I_SCALE_C, k.I_BNORM_A, k.I_BNORM_C)
+        self._info = np.zeros(k.INFO, dtype=np.float64)
+        self._hp = np.zeros(self._k.AC_HP, dtype=np.float64)
+        self._hp[self._k.HP_GAMMA] = self.gamma
+        self._hp[self._k.HP_TAU] = self.entropy_coef
+        self._hp_key: tuple[Any, ...] | None = None
         self._action = np.zeros(self._action_dim if self._dist == self._k.GAUSSIAN else 1, dtype=np.float32)
         self._no_action = np.zeros(1, dtype=np.float32)
         self._no_input = np.zeros(0, dtype=np.float32)
+        self._no_env_action = np.zeros((1, 0), dtype=np.float32)
+        self._gaussian = self._dist == self._k.GAUSSIAN
+        #: the last action returned by act (known to be a valid float32 vector)
+        self._last_action: np.ndarray | None = None
+        #: the clipping bounds of act_clipped, as given and as kernel inputs
+        self._low_src: np.ndarray | None = None
+        self._high_src: np.ndarray | None = None
+        self._low = self._high = self._no_input
         self._n_draws = self._action_dim if self._dist == self._k.GAUSSIAN else 1
         self._actor_params = params_a
         #: the observation whose actor forward pass is in the kernels' slot 0, and the actor's torch version
         #: counters when it was computed
         self._act_obs: np.ndarray | None = None
-        self._versions: list[int] = []
+        self._version = -1
         #: the observation of the last act() call, when it used or computed the kept forward pass
         self._checked_obs: np.ndarray | None = None
         self._input_obs: np.ndarray | None = None
@@ -485,26 +503,81 @@ class FusedACLearner(ACLearner):
         self._input_obs, self._input_x = obs, x
         return x
 
-    def _actor_versions(self) -> list[int]:
-        """torch's version counters of the actor parameters (they change when torch writes the weights)."""
-        return [p._version for p in self._actor_params]
+    def _actor_version(self) -> int:
+        """Sum of torch's version counters of the actor parameters (it grows whenever torch writes one)."""
+        return sum(map(_VERSION, self._actor_params))
+
+    def _draws(self, noise: np.ndarray) -> np.ndarray:
+        """``noise`` as the kernels take it: float64, 1-D, C-contiguous, with enough draws."""
+        if type(noise) is not np.ndarray or noise.dtype is not _F64 or noise.ndim != 1 or not noise.flags.c_contiguous:
+            noise = np.ascontiguousarray(noise, dtype=np.float64).reshape(-1)
+        if noise.shape[0] < self._n_draws:
+            raise ValueError(f"Expected {self._n_draws} standard draws, got shape {np.shape(noise)}")
+        return noise
+
+    def _sample(self, obs: np.ndarray, noise: np.ndarray, low: np.ndarray, high: np.ndarray, out: np.ndarray) -> int:
+        """Sample into ``self._action`` (and ``out`` clipped), reusing the kept forward pass of ``obs`` if valid."""
+        draws = self._draws(noise)
+        if obs is self._act_obs and self._actor_version() == self._version:
+            # the previous update left the forward pass of ``obs`` with the current weights in slot 0
+            index = self._k.ac_sample(self._actor.net, draws, self._dist, self._action, low, high, out)
+        else:
+            index = self._k.ac_act(self._actor.net, self._input(obs), draws, self._dist, self._action, low, high, out)
+            self._act_obs = obs
+            self._version = self._actor_version()
+        self._checked_obs = obs
+        return int(index)
 
     def act(self, obs: np.ndarray, noise: np.ndarray) -> np.ndarray:
-        draws = np.asarray(noise, dtype=np.float64).reshape(-1)
-        if draws.shape[0] < self._n_draws:
-            raise ValueError(f"Expected {self._n_draws} standard draws, got shape {np.shape(noise)}")
-        k = self._k
-        if obs is self._act_obs and self._actor_versions() == self._versions:
-            # the previous update left the forward pass of ``obs`` with the current weights in slot 0
-            index = k.ac_sample(self._actor.net, draws, self._dist, self._action)
-        else:
-            index = k.ac_act(self._actor.net, self._input(obs), draws, self._dist, self._action)
-            self._act_obs = obs
-            self._versions = self._actor_versions()
-        self._checked_obs = obs
-        if self._dist == k.GAUSSIAN:
-            return self._action.copy()
+        no = self._no_input
+        index = self._sample(obs, noise, no, no, self._no_env_action)
+        if self._gaussian:
+            self._last_action = action = self._action.copy()
+            return action
         return np.array(index, dtype=np.int64)
+
+    def act_clipped(
+        self, obs: np.ndarray, noise: np.ndarray, low: np.ndarray, high: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        if not self._gaussian:
+            raise TypeError("act_clipped is for Gaussian (Box action space) policies")
+        if low is not self._low_src or high is not self._high_src:
+            self._low, self._high = _as_input(low, self._action_dim), _as_input(high, self._action_dim)
+            self._low_src, self._high_src = low, high
+        env_action = np.empty((1, self._action_dim), dtype=np.float32)
+        self._sample(obs, noise, self._low, self._high, env_action)
+        self._last_action = action = self._action.copy()
+        return action, env_action
+
+    def _hyperparameters(self) -> np.ndarray:
+        """The kernel's hyperparameter array, refilled from the optimizer groups when one of them changed."""
+        groups = self.optimizer.param_groups
+        ga = groups[self._group_a]
+        gc = groups[self._group_c]
+        key: tuple[Any, ...] = (
+            ga["lr"],
+            ga["kappa"],
+            ga["gamma"],
+            ga["lamda"],
+            gc["lr"],
+            gc["kappa"],
+            gc["gamma"],
+            gc["lamda"],
+        )
+        if self._adaptive:
+            key += (ga["beta2"], ga["eps"], ga["bias_correction"], gc["beta2"], gc["eps"], gc["bias_correction"])
+        if key != self._hp_key:
+            k, hp = self._k, self._hp
+            for base, g in ((k.HP_A, ga), (k.HP_C, gc)):
+                hp[base + k.HP_LR] = float(g["lr"])
+                hp[base + k.HP_KAPPA] = float(g["kappa"])
+                hp[base + k.HP_DECAY] = float(g["gamma"] * g["lamda"])
+                if self._adaptive:
+                    hp[base + k.HP_BETA2] = float(g["beta2"])
+                    hp[base + k.HP_EPS] = float(g["eps"])
+                    hp[base + k.HP_BC] = 1.0 if g["bias_correction"] else 0.0
+            self._hp_key = key
+        return self._hp
 
     def update(
         self,
@@ -526,36 +599,21 @@ class FusedACLearner(ACLearner):
         x = self._input(obs)
         x_next = x if terminated else self._input(next_obs)
         x_act = self._no_input if next_act_obs is None else self._input(next_act_obs)
-        if self._dist == k.GAUSSIAN:
-            action_f = _as_input(np.asarray(action), self._action_dim)
+        if self._gaussian:
+            action_f = action if action is self._last_action else _as_input(np.asarray(action), self._action_dim)
             action_i = 0
         else:
             action_f = self._no_action
             action_i = int(action)
             if not 0 <= action_i < self._action_dim:
                 raise ValueError(f"Invalid action {action!r} for {self._action_dim} actions")
-        groups = opt.param_groups
-        ga = groups[self._group_a]
-        gc = groups[self._group_c]
-        if self._adaptive:
-            b_a, e_a, c_a = float(ga["beta2"]), float(ga["eps"]), int(bool(ga["bias_correction"]))
-            b_c, e_c, c_c = float(gc["beta2"]), float(gc["eps"]), int(bool(gc["bias_correction"]))
-        else:
-            b_a = e_a = b_c = e_c = 0.0
-            c_a = c_c = 0
         status = k.ac_update(
-            self._actor.net, self._critic.net, x, x_next, action_f, action_i, self._dist,
-            float(reward), self.gamma, self.entropy_coef, int(bool(terminated)), int(bool(reset)), ready, x_act,
-            float(ga["lr"]), float(ga["kappa"]), float(ga["gamma"] * ga["lamda"]),
-            float(gc["lr"]), float(gc["kappa"]), float(gc["gamma"] * gc["lamda"]),
-            b_a, e_a, c_a, b_c, e_c, c_c, self._info,
+            self._actor.net, self._critic.net, x, x_next, x_act, action_f, action_i, self._dist, float(reward),
+            1 if terminated else 0, 1 if reset else 0, ready, self._hyperparameters(), self._info,
         )  # fmt: skip
-        info = self._info.tolist()
-        delta, entropy = info[k.I_DELTA], info[k.I_ENTROPY]
+        delta, entropy, scale_a, scale_c, norm_a, norm_c = self._info.tolist()[:6]
         if status == k.BAD_DELTA:
             return ACUpdateInfo(delta, entropy, math.nan, math.nan, math.nan)
-        scale_a, scale_c = info[k.I_SCALE_A], info[k.I_SCALE_C]
-        norm_a, norm_c = info[k.I_BNORM_A], info[k.I_BNORM_C]
         scales, norms = opt.last_step_scale, opt.last_trace_norm  # type: ignore[attr-defined]
         scales[self._group_a], norms[self._group_a] = scale_a, norm_a
         scales[self._group_c], norms[self._group_c] = scale_c, norm_c

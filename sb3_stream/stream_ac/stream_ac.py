@@ -19,6 +19,16 @@ from sb3_stream.stream_ac.policies import CnnPolicy, MlpPolicy, StreamACPolicy
 
 SelfStreamAC = TypeVar("SelfStreamAC", bound="StreamAC")
 
+#: per-update statistics logged as ``train/<key>`` (means between two log dumps)
+_STATISTICS = (
+    "abs_td_error",
+    "entropy",
+    "actor_scaled_fraction",
+    "actor_step_scale",
+    "critic_scaled_fraction",
+    "critic_step_scale",
+)
+
 
 class AutogradACLearner(ACLearner):
     """
@@ -225,10 +235,10 @@ class StreamAC(StreamAlgorithm):
 
     def _stream_step(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         # A ~ π(·|S, θ): the learner maps standard draws to an (unclipped) action
-        if self._continuous:
-            action = self.learner.act(obs, self.rng.standard_normal(self._action_dim).astype(np.float32))
-            env_action = np.minimum(np.maximum(action, self._action_low), self._action_high)[None]  # clip
-            return action, env_action
+        if self._continuous:  # ε ~ N(0, I); A = μ + σ·ε unclipped for the update, clipped for the env
+            return self.learner.act_clipped(
+                obs, self.rng.standard_normal(self._action_dim), self._action_low, self._action_high
+            )
         action = self.learner.act(obs, self.rng.random(1))
         return action, action[None]
 
@@ -242,17 +252,15 @@ class StreamAC(StreamAlgorithm):
         done: bool,
         new_obs: np.ndarray,
     ) -> None:
-        info = self.learner.update(obs, action, reward, next_obs, terminated, reset=done, next_act_obs=new_obs)
-        if not is_finite(info.delta, info.trace_norm):
-            self._raise_divergence(info.delta, info.trace_norm)
+        delta, entropy, actor_scale, critic_scale, trace_norm = self.learner.update(
+            obs, action, reward, next_obs, terminated, reset=done, next_act_obs=new_obs
+        )
+        if not is_finite(delta, trace_norm):
+            self._raise_divergence(delta, trace_norm)
         self._n_updates += 1
-        self._step_stats.add(
-            abs_td_error=abs(info.delta),
-            entropy=info.entropy,
-            actor_scaled_fraction=float(info.actor_scale < 1.0),
-            actor_step_scale=info.actor_scale,
-            critic_scaled_fraction=float(info.critic_scale < 1.0),
-            critic_step_scale=info.critic_scale,
+        self._step_stats.add_row(
+            _STATISTICS,
+            (abs(delta), entropy, float(actor_scale < 1.0), actor_scale, float(critic_scale < 1.0), critic_scale),
         )
 
     def _record_step_statistics(self) -> None:

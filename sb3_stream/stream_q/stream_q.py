@@ -44,6 +44,9 @@ from sb3_stream.stream_q.policies import AtariPolicy, CnnPolicy, MinAtarPolicy, 
 
 SelfStreamQ = TypeVar("SelfStreamQ", bound="StreamQ")
 
+#: per-update statistics logged as ``train/<key>`` (means between two log dumps)
+_STATISTICS = ("abs_td_error", "scaled_fraction", "step_scale", "non_greedy_fraction")
+
 
 class StreamQ(StreamAlgorithm):
     """
@@ -260,12 +263,7 @@ class StreamQ(StreamAlgorithm):
         if not is_finite(info.delta, info.trace_norm):
             self._raise_divergence(info.delta, info.trace_norm)
         self._n_updates += 1
-        self._step_stats.add(
-            abs_td_error=abs(info.delta),
-            scaled_fraction=float(info.scale < 1.0),
-            step_scale=info.scale,
-            non_greedy_fraction=float(non_greedy),
-        )
+        self._step_stats.add_row(_STATISTICS, (abs(info.delta), float(info.scale < 1.0), info.scale, float(non_greedy)))
 
     def _record_step_statistics(self) -> None:
         self.logger.record("rollout/exploration_rate", self.exploration_rate)

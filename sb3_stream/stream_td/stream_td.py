@@ -53,6 +53,9 @@ from sb3_stream.stream_td.policies import CnnValuePolicy, MlpPolicy, StreamValue
 
 SelfStreamTD = TypeVar("SelfStreamTD", bound="StreamTD")
 
+#: per-update statistics logged as ``train/<key>`` (means between two log dumps)
+_STATISTICS = ("abs_td_error", "scaled_fraction", "step_scale")
+
 #: A cumulant: ``None`` (the reward), an index into the raw next observation, or ``f(raw_next_obs, reward, info)``.
 Cumulant = int | Callable[[np.ndarray, float, dict[str, Any]], float] | None
 #: A behaviour policy: ``None`` (uniform random), ``f(raw_obs) -> action`` or an SB3 model.
@@ -323,11 +326,7 @@ class StreamTD(StreamAlgorithm):
             self._raise_divergence(info.delta, info.trace_norm)
         self.last_prediction = (target - info.delta) * self._cumulant_scale()
         self._n_updates += 1
-        self._step_stats.add(
-            abs_td_error=abs(info.delta),
-            scaled_fraction=float(info.scale < 1.0),
-            step_scale=info.scale,
-        )
+        self._step_stats.add_row(_STATISTICS, (abs(info.delta), float(info.scale < 1.0), info.scale))
 
     def learn(
         self: SelfStreamTD,
