@@ -110,6 +110,37 @@ class ACLearner(ABC):
         already hold this step's gradient).
         """
 
+    def update_and_act(
+        self,
+        obs: np.ndarray,
+        action: np.ndarray,
+        reward: float,
+        next_obs: np.ndarray,
+        terminated: bool,
+        reset: bool,
+        next_act_obs: np.ndarray,
+        noise: np.ndarray,
+        low: np.ndarray | None = None,
+        high: np.ndarray | None = None,
+    ) -> tuple[ACUpdateInfo, np.ndarray | None, np.ndarray | None]:
+        """
+        :meth:`update`, then (optionally) the next action: sampled for ``next_act_obs`` from ``noise`` with
+        the new weights, as :meth:`act` (or :meth:`act_clipped` when ``low`` and ``high`` are given) would.
+
+        :return: the update's report, and the next action and its environment version (shape
+            ``(1, ...)``), or ``None, None`` when no action was prepared (this default never prepares one;
+            nor does any learner after a divergence). A prepared action stays valid while
+            :meth:`prepared` says so.
+        """
+        return self.update(obs, action, reward, next_obs, terminated, reset, next_act_obs), None, None
+
+    def prepared(self, obs: np.ndarray) -> bool:
+        """
+        Whether the action that :meth:`update_and_act` prepared for ``obs`` is still valid: the actor
+        weights did not change since. ``False`` when none was prepared.
+        """
+        return False
+
 
 class ValueLearner(ABC):
     """

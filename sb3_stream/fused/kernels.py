@@ -138,6 +138,7 @@ I_ZNORM_A = 6  # ‖z‖₁
 I_ZNORM_C = 7
 I_V = 8
 I_V_NEXT = 9
+I_INDEX = 10  # ac_update: the sampled next action of a softmax policy
 INFO = 16
 
 _FLAGS = dict(nogil=True, error_model="numpy", boundscheck=False)
@@ -1097,8 +1098,9 @@ def _actor_seed(anet: np.ndarray, dist: int, action_f: np.ndarray, action_i: int
 
 
 @_jit(
-    "int64(int64[::1], int64[::1], float32[::1], float32[::1], float32[::1], float32[::1], int64, int64, float64,"
-    " int64, int64, int64, float64[::1], float64[::1])"
+    "int64(int64[::1], int64[::1], float32[::1], float32[::1], float32[::1], float64[::1], float32[::1], float32[::1],"
+    " float32[::1], float32[:, ::1], float32[::1], int64, int64, float64, int64, int64, int64, float64[::1],"
+    " float64[::1])"
 )
 def ac_update(
     anet: np.ndarray,
@@ -1106,6 +1108,11 @@ def ac_update(
     x: np.ndarray,
     x_next: np.ndarray,
     x_act: np.ndarray,
+    noise: np.ndarray,
+    low: np.ndarray,
+    high: np.ndarray,
+    next_action: np.ndarray,
+    next_env_action: np.ndarray,
     action_f: np.ndarray,
     action_i: int,
     dist: int,
@@ -1121,8 +1128,10 @@ def ac_update(
     :class:`sb3_stream.fused.learners.FusedACLearner`) with the hyperparameters ``hp`` (layout ``HP_*``);
     fills ``info`` and returns a status code.
     ``actor_ready`` = 1 reuses the actor forward pass of ``x`` left in slot 0 by :func:`ac_act` (or by the
-    previous update). After a successful update the actor forward pass of ``x_act`` (the next observation to
-    act on) with the new weights is left in slot 0 when ``x_act`` is not empty, ready for :func:`ac_sample`.
+    previous update). After a successful update, when ``x_act`` (the next observation to act on) is not
+    empty, its actor forward pass with the new weights is left in slot 0 and, when ``noise`` is not empty,
+    the next action is sampled from it as by :func:`ac_sample` into ``next_action`` / ``next_env_action``
+    (softmax: the index in ``info[I_INDEX]``).
     """
     gamma = hp[HP_GAMMA]
     tau = hp[HP_TAU]
@@ -1179,6 +1188,8 @@ def ac_update(
     _apply(cnet, cbase, dec_c, np.float32(lr_c * scale_c * delta), rs, delta, beta2_c, eps_c, bc_c)
     if x_act.shape[0] > 0:
         _forward(anet, 0, x_act)
+        if noise.shape[0] > 0:
+            info[I_INDEX] = ac_sample(anet, noise, dist, next_action, low, high, next_env_action)
     return OK
 
 

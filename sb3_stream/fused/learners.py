@@ -395,6 +395,7 @@ class FusedACLearner(ACLearner):
         self._no_action = np.zeros(1, dtype=np.float32)
         self._no_input = np.zeros(0, dtype=np.float32)
         self._no_env_action = np.zeros((1, 0), dtype=np.float32)
+        self._no_draws = np.zeros(0, dtype=np.float64)
         self._gaussian = self._dist == self._k.GAUSSIAN
         #: the last action returned by act (known to be a valid float32 vector)
         self._last_action: np.ndarray | None = None
@@ -589,11 +590,68 @@ class FusedACLearner(ACLearner):
         reset: bool,
         next_act_obs: np.ndarray | None = None,
     ) -> ACUpdateInfo:
+        no = self._no_input
+        return self._update(
+            obs, action, reward, next_obs, terminated, reset, next_act_obs, self._no_draws, no, no, self._no_env_action
+        )
+
+    def update_and_act(
+        self,
+        obs: np.ndarray,
+        action: np.ndarray,
+        reward: float,
+        next_obs: np.ndarray,
+        terminated: bool,
+        reset: bool,
+        next_act_obs: np.ndarray,
+        noise: np.ndarray,
+        low: np.ndarray | None = None,
+        high: np.ndarray | None = None,
+    ) -> tuple[ACUpdateInfo, np.ndarray | None, np.ndarray | None]:
+        draws = self._draws(noise)
+        if low is None or high is None or not self._gaussian:
+            lo = hi = self._no_input
+            env_action = self._no_env_action
+        else:
+            if low is not self._low_src or high is not self._high_src:
+                self._low, self._high = _as_input(low, self._action_dim), _as_input(high, self._action_dim)
+                self._low_src, self._high_src = low, high
+            lo, hi = self._low, self._high
+            env_action = np.empty((1, self._action_dim), dtype=np.float32)
+        info = self._update(obs, action, reward, next_obs, terminated, reset, next_act_obs, draws, lo, hi, env_action)
+        if self._act_obs is not next_act_obs:  # not updated (divergence)
+            return info, None, None
+        if self._gaussian:
+            self._last_action = next_action = self._action.copy()
+            return info, next_action, (env_action if env_action.shape[1] else next_action[None])
+        next_index = np.array(int(self._info[self._k.I_INDEX]), dtype=np.int64)
+        return info, next_index, next_index[None]
+
+    def prepared(self, obs: np.ndarray) -> bool:
+        valid = obs is self._act_obs and self._actor_version() == self._version
+        if valid:
+            self._checked_obs = obs
+        return valid
+
+    def _update(
+        self,
+        obs: np.ndarray,
+        action: np.ndarray,
+        reward: float,
+        next_obs: np.ndarray,
+        terminated: bool,
+        reset: bool,
+        next_act_obs: np.ndarray | None,
+        draws: np.ndarray,
+        low: np.ndarray,
+        high: np.ndarray,
+        env_action: np.ndarray,
+    ) -> ACUpdateInfo:
         k = self._k
         opt = self.optimizer
         if opt.state is not self._state:  # load_state_dict replaced the state tensors
             self._bind()
-        # reuse the actor forward pass of ``obs`` if act() just checked it
+        # reuse the actor forward pass of ``obs`` if act() or prepared() just checked it
         ready = 1 if obs is self._checked_obs and obs is self._act_obs else 0
         self._act_obs = self._checked_obs = None
         x = self._input(obs)
@@ -608,8 +666,9 @@ class FusedACLearner(ACLearner):
             if not 0 <= action_i < self._action_dim:
                 raise ValueError(f"Invalid action {action!r} for {self._action_dim} actions")
         status = k.ac_update(
-            self._actor.net, self._critic.net, x, x_next, x_act, action_f, action_i, self._dist, float(reward),
-            1 if terminated else 0, 1 if reset else 0, ready, self._hyperparameters(), self._info,
+            self._actor.net, self._critic.net, x, x_next, x_act, draws, low, high, self._action, env_action,
+            action_f, action_i, self._dist, float(reward), 1 if terminated else 0, 1 if reset else 0, ready,
+            self._hyperparameters(), self._info,
         )  # fmt: skip
         delta, entropy, scale_a, scale_c, norm_a, norm_c = self._info.tolist()[:6]
         if status == k.BAD_DELTA:

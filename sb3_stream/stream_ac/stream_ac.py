@@ -176,6 +176,11 @@ class StreamAC(StreamAlgorithm):
         self.entropy_coef = entropy_coef
         self.actor_kappa = actor_kappa
         self.critic_kappa = critic_kappa
+        #: the draws of the next action (made after the last update; saved with the model)
+        self._pending_noise: np.ndarray | None = None
+        #: the next action prepared by the learner for the observation ``_pending_obs`` (not saved)
+        self._pending_action: tuple[np.ndarray, np.ndarray] | None = None
+        self._pending_obs: np.ndarray | None = None
         super().__init__(
             policy,
             env,
@@ -222,8 +227,11 @@ class StreamAC(StreamAlgorithm):
         if self._continuous:
             assert isinstance(self.action_space, spaces.Box)
             self._action_dim = int(np.prod(self.action_space.shape))
-            self._action_low = self.action_space.low.astype(np.float32)
-            self._action_high = self.action_space.high.astype(np.float32)
+            self._action_low: np.ndarray | None = self.action_space.low.astype(np.float32)
+            self._action_high: np.ndarray | None = self.action_space.high.astype(np.float32)
+        else:
+            self._action_dim = 1
+            self._action_low = self._action_high = None
 
     def _make_learner(self, backend: str) -> tuple[ACLearner, str]:
         policy, gamma, tau = self.policy, self.gamma, self.entropy_coef
@@ -233,13 +241,26 @@ class StreamAC(StreamAlgorithm):
             lambda: AutogradACLearner(policy, gamma, tau),
         )
 
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "_pending_action", "_pending_obs"]
+
+    def _draw(self) -> np.ndarray:
+        """The standard draws of one action: ε ~ N(0, I) (Gaussian) or u ~ U[0, 1) (softmax)."""
+        return self.rng.standard_normal(self._action_dim) if self._continuous else self.rng.random(1)
+
     def _stream_step(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        # A ~ π(·|S, θ): the learner maps standard draws to an (unclipped) action
-        if self._continuous:  # ε ~ N(0, I); A = μ + σ·ε unclipped for the update, clipped for the env
-            return self.learner.act_clipped(
-                obs, self.rng.standard_normal(self._action_dim), self._action_low, self._action_high
-            )
-        action = self.learner.act(obs, self.rng.random(1))
+        # A ~ π(·|S, θ), unclipped for the update and clipped for the env. Each step's draws are made
+        # right after the previous update (so one learner call can also sample the action); the k-th
+        # draw of ``rng`` always serves the k-th action, across learn() calls and save / load.
+        pending = self._pending_action
+        if pending is not None and obs is self._pending_obs and self.learner.prepared(obs):
+            self._pending_action = self._pending_obs = self._pending_noise = None
+            return pending
+        noise = self._pending_noise if self._pending_noise is not None else self._draw()
+        self._pending_action = self._pending_obs = self._pending_noise = None
+        if self._action_low is not None and self._action_high is not None:
+            return self.learner.act_clipped(obs, noise, self._action_low, self._action_high)
+        action = self.learner.act(obs, noise)
         return action, action[None]
 
     def _stream_update(
@@ -252,11 +273,16 @@ class StreamAC(StreamAlgorithm):
         done: bool,
         new_obs: np.ndarray,
     ) -> None:
-        delta, entropy, actor_scale, critic_scale, trace_norm = self.learner.update(
-            obs, action, reward, next_obs, terminated, reset=done, next_act_obs=new_obs
+        noise = self._draw()  # for the next action (on ``new_obs``)
+        info, next_action, next_env_action = self.learner.update_and_act(
+            obs, action, reward, next_obs, terminated, done, new_obs, noise, self._action_low, self._action_high
         )
+        delta, entropy, actor_scale, critic_scale, trace_norm = info
         if not is_finite(delta, trace_norm):
             self._raise_divergence(delta, trace_norm)
+        self._pending_noise, self._pending_obs = noise, new_obs
+        if next_action is not None:
+            self._pending_action = (next_action, next_env_action)  # type: ignore[assignment]
         self._n_updates += 1
         self._step_stats.add_row(
             _STATISTICS,
