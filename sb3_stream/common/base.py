@@ -429,7 +429,7 @@ class StreamAlgorithm(BaseAlgorithm):
             self._stream_update(obs, learner_action, float(rewards[0]), next_obs, terminated, done, new_obs)  # type: ignore[arg-type]
             self._last_obs = new_obs  # type: ignore[assignment]
             self._last_episode_starts = dones
-            self._update_current_progress_remaining(self.num_timesteps, total_timesteps)
+            self._current_progress_remaining = 1.0 - float(self.num_timesteps) / float(total_timesteps)
             if not self._constant_lr:
                 self._update_learning_rate(self.policy.optimizer)
 

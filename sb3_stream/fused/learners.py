@@ -62,6 +62,13 @@ VERIFY_TOLERANCE = 1e-5
 _F32 = np.dtype(np.float32)
 _F64 = np.dtype(np.float64)
 _VERSION = operator.attrgetter("_version")
+
+
+def _ac_info(values: tuple[float, float, float, float, float]) -> ACUpdateInfo:
+    """``ACUpdateInfo(*values)`` without the Python-level ``__new__`` of a NamedTuple."""
+    return tuple.__new__(ACUpdateInfo, values)  # type: ignore[type-var]
+
+
 _KERNELS: ModuleType | None = None
 _KERNEL_ERROR: str | None = None
 _COMPILE_SECONDS = 0.0
@@ -628,7 +635,7 @@ class FusedACLearner(ACLearner):
         return info, next_index, next_index[None]
 
     def prepared(self, obs: np.ndarray) -> bool:
-        valid = obs is self._act_obs and self._actor_version() == self._version
+        valid = obs is self._act_obs and sum(map(_VERSION, self._actor_params)) == self._version
         if valid:
             self._checked_obs = obs
         return valid
@@ -654,9 +661,12 @@ class FusedACLearner(ACLearner):
         # reuse the actor forward pass of ``obs`` if act() or prepared() just checked it
         ready = 1 if obs is self._checked_obs and obs is self._act_obs else 0
         self._act_obs = self._checked_obs = None
-        x = self._input(obs)
+        x = self._input_x if obs is self._input_obs else self._input(obs)
         x_next = x if terminated else self._input(next_obs)
-        x_act = self._no_input if next_act_obs is None else self._input(next_act_obs)
+        if next_act_obs is None:
+            x_act = self._no_input
+        else:
+            x_act = self._input_x if next_act_obs is self._input_obs else self._input(next_act_obs)
         if self._gaussian:
             action_f = action if action is self._last_action else _as_input(np.asarray(action), self._action_dim)
             action_i = 0
@@ -672,7 +682,7 @@ class FusedACLearner(ACLearner):
         )  # fmt: skip
         delta, entropy, scale_a, scale_c, norm_a, norm_c = self._info.tolist()[:6]
         if status == k.BAD_DELTA:
-            return ACUpdateInfo(delta, entropy, math.nan, math.nan, math.nan)
+            return _ac_info((delta, entropy, math.nan, math.nan, math.nan))
         scales, norms = opt.last_step_scale, opt.last_trace_norm  # type: ignore[attr-defined]
         scales[self._group_a], norms[self._group_a] = scale_a, norm_a
         scales[self._group_c], norms[self._group_c] = scale_c, norm_c
@@ -682,7 +692,7 @@ class FusedACLearner(ACLearner):
                 trace_norm = math.inf  # a bound overflowed: report the divergence
         elif next_act_obs is not None:
             self._act_obs = next_act_obs  # its actor forward pass, with the new weights, is in slot 0
-        return ACUpdateInfo(delta, entropy, scale_a, scale_c, trace_norm)
+        return _ac_info((delta, entropy, scale_a, scale_c, trace_norm))
 
 
 # ---------------------------------------------------------------------------------------------------------------

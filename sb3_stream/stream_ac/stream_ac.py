@@ -11,7 +11,7 @@ from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 
-from sb3_stream.common.base import StreamAlgorithm, is_finite, sign
+from sb3_stream.common.base import StreamAlgorithm, sign
 from sb3_stream.common.learner import ACLearner, ACUpdateInfo
 from sb3_stream.common.learners import select_learner
 from sb3_stream.common.optim import StreamOptimizer, get_stream_optimizer_class
@@ -278,7 +278,7 @@ class StreamAC(StreamAlgorithm):
             obs, action, reward, next_obs, terminated, done, new_obs, noise, self._action_low, self._action_high
         )
         delta, entropy, actor_scale, critic_scale, trace_norm = info
-        if not is_finite(delta, trace_norm):
+        if not (math.isfinite(delta) and math.isfinite(trace_norm)):
             self._raise_divergence(delta, trace_norm)
         self._pending_noise, self._pending_obs = noise, new_obs
         if next_action is not None:
