@@ -138,39 +138,54 @@ def main() -> None:
     parser.add_argument("--baseline-steps", type=int, default=3_000, help="timed steps per SB3 baseline")
     parser.add_argument("--warmup", type=int, default=1_000)
     parser.add_argument(
-        "--repeats", type=int, default=3, help="interleaved repetitions of the stream / floor runs (medians reported)"
+        "--repeats",
+        type=int,
+        default=5,
+        help="interleaved repetitions of the fused / autograd / floor runs (medians reported)",
     )
     parser.add_argument("--skip-baselines", action="store_true")
+    parser.add_argument("--envs", nargs="*", default=None, help="only these cases (labels), e.g. HalfCheetah-v4")
     parser.add_argument("--json", default="throughput.json")
     args = parser.parse_args()
+    cases = CASES if not args.envs else [case for case in CASES if case[0] in args.envs]
+    if not cases:
+        parser.error(f"--envs: no case among {args.envs}; the cases are {[case[0] for case in CASES]}")
 
     rows = []
-    for label, algo, env_id, policy, baselines in CASES:
+    for label, algo, env_id, policy, baselines in cases:
         row: dict[str, Any] = {"env": label, "algo": algo}
-        # interleave the repetitions so that a slow phase of a shared machine hits every variant alike
+        # Interleave the repetitions so that a slow phase of a shared machine hits every variant alike; each
+        # ratio is taken within one repetition (runs seconds apart), and the medians of the ratios reported.
         reps: dict[str, list[dict[str, Any]]] = {"fused": [], "autograd": [], "env_floor": []}
         for _ in range(args.repeats):
             reps["fused"].append(stream_agent(algo, env_id, policy, "fused", args.steps, args.warmup))
+            reps["env_floor"].append(env_floor(algo, env_id, policy, args.steps))
             reps["autograd"].append(
                 stream_agent(algo, env_id, policy, "autograd", max(args.steps // 5, 1000), args.warmup)
             )
-            reps["env_floor"].append(env_floor(algo, env_id, policy, args.steps))
+        sps = {key: [r["steps_per_second"] for r in runs] for key, runs in reps.items()}
+        over_floor = [f / a for a, f in zip(sps["fused"], sps["env_floor"], strict=True)]
+        over_autograd = [a / b for a, b in zip(sps["fused"], sps["autograd"], strict=True)]
         for key, runs in reps.items():
-            runs.sort(key=lambda r: r["steps_per_second"])
-            row[key] = {**runs[len(runs) // 2], "all_steps_per_second": [r["steps_per_second"] for r in runs]}
+            ordered = sorted(runs, key=lambda r: r["steps_per_second"])
+            row[key] = {**ordered[len(runs) // 2], "all_steps_per_second": sps[key]}
+        row["fused_over_autograd"] = float(np.median(over_autograd))
+        row["agent_step_over_floor_step"] = float(np.median(over_floor))  # (1/fused) / (1/floor)
+        row["all_fused_over_autograd"] = over_autograd
+        row["all_agent_step_over_floor_step"] = over_floor
         if not args.skip_baselines:
             for name in baselines:
                 row[name] = sb3_baseline(name, env_id, args.baseline_steps)
-        fused, auto, floor = (row[k]["steps_per_second"] for k in ("fused", "autograd", "env_floor"))
-        row["fused_over_autograd"] = fused / auto
-        row["agent_step_over_floor_step"] = floor / fused  # (1/fused) / (1/floor)
         rows.append(row)
         print(f"done: {label}", flush=True)
 
     header = f"{'env':<22} {'algo':<9} {'fused':>8} {'autograd':>9} {'floor':>8} {'fused/auto':>10} {'step/floor':>10}"
     extra = sorted({k for r in rows for k in r if k in ("ppo", "sac", "dqn")})
     header += "".join(f" {name.upper():>8}" for name in extra)
-    print(f"\nsteps per second (one process, one thread; medians of {args.repeats} interleaved repetitions)")
+    print(
+        f"\nsteps per second (one process, one thread; medians of {args.repeats} interleaved repetitions; "
+        "ratios: medians of the per-repetition ratios)"
+    )
     print(header)
     for r in rows:
         line = (
@@ -180,6 +195,9 @@ def main() -> None:
         )
         line += "".join(f" {r[name]['steps_per_second']:>8.0f}" if name in r else f" {'-':>8}" for name in extra)
         print(line)
+    for r in rows:
+        ratios = ", ".join(f"{x:.2f}" for x in r["all_agent_step_over_floor_step"])
+        print(f"agent step / floor step per repetition, {r['env']}: {ratios}")
     print("\ncompile / warm-up seconds (fused):", {r["env"]: round(r["fused"]["warmup_seconds"], 2) for r in rows})
     meta = {"machine": platform.platform(), "processor": platform.processor(), "cpus": os.cpu_count()}
     with open(args.json, "w") as f:

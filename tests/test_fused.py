@@ -243,6 +243,84 @@ def test_leaf_modules_order() -> None:
 # ---------------------------------------------------------------------------------------------------------------
 # Stream AC
 # ---------------------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("dist", ["gaussian", "softmax"])
+def test_ac_prepared_next_action_is_the_acted_one(dist: str) -> None:
+    """
+    The three ways to act -- act() then update(), update() told the next observation, and update_and_act() --
+    give bit-identical actions and weights; a torch write to the weights invalidates a prepared action.
+    """
+    continuous = dist == "gaussian"
+    action_space = spaces.Box(-0.5, 0.5, (6,)) if continuous else spaces.Discrete(4)
+    low = high = None
+    if continuous:
+        low, high = np.full(6, -0.5, dtype=np.float32), np.full(6, 0.5, dtype=np.float32)
+    base = _ac_policy(action_space)
+    policies = [copy.deepcopy(base) for _ in range(3)]
+    learners = [make_fused_ac_learner(p, p.optimizer, GAMMA, TAU)[0] for p in policies]
+    assert all(isinstance(lrn, FusedACLearner) for lrn in learners)
+    rng = np.random.default_rng(3)
+    obs = [rng.standard_normal((1, 18)).astype(np.float32)] * 3
+    noise = rng.standard_normal(6) if continuous else rng.random(1)
+    prepared: tuple[Any, Any] | None = None
+    for t in range(300):
+        if continuous:
+            a0, e0 = learners[0].act_clipped(obs[0], noise, low, high)
+            a1, e1 = learners[1].act_clipped(obs[1], noise, low, high)
+            np.testing.assert_array_equal(e0, np.minimum(np.maximum(a0, low), high)[None])
+        else:
+            a0 = learners[0].act(obs[0], noise)
+            a1 = learners[1].act(obs[1], noise)
+            e0 = e1 = a0[None]
+        if prepared is None:
+            assert not learners[2].prepared(obs[2])
+            a2 = learners[2].act_clipped(obs[2], noise, low, high)[0] if continuous else learners[2].act(obs[2], noise)
+        else:
+            assert learners[2].prepared(obs[2])
+            a2, e2 = prepared
+            np.testing.assert_array_equal(e2, e0)
+        np.testing.assert_array_equal(a0, a1)
+        np.testing.assert_array_equal(a0, a2)
+        next_obs = rng.standard_normal((1, 18)).astype(np.float32)
+        reward, end = _reward(rng), rng.random() < 1 / 40
+        terminated = end and rng.random() < 0.5
+        new_obs = rng.standard_normal((1, 18)).astype(np.float32) if end else next_obs
+        noise = rng.standard_normal(6) if continuous else rng.random(1)
+        i0 = learners[0].update(obs[0], a0, reward, next_obs, terminated, end)
+        i1 = learners[1].update(obs[1], a1, reward, next_obs, terminated, end, next_act_obs=new_obs)
+        i2, n2, ne2 = learners[2].update_and_act(
+            obs[2], a2, reward, next_obs, terminated, end, new_obs, noise, low, high
+        )
+        assert i0 == i1 == i2
+        assert n2 is not None and ne2 is not None
+        prepared = (n2, ne2)
+        obs = [new_obs.copy(), new_obs, new_obs]
+    for p in policies[1:]:
+        for w, w0 in zip(p.parameters(), policies[0].parameters(), strict=True):
+            assert torch.equal(w, w0)
+    # a torch write (load_state_dict, as set_parameters does) invalidates the prepared action
+    policies[2].load_state_dict(policies[0].state_dict())
+    assert not learners[2].prepared(obs[2])
+    with torch.no_grad():
+        next(policies[2].parameters()).mul_(0.5)
+    recomputed = learners[2].act(obs[2], noise)
+    reference = make_fused_ac_learner(policies[2], policies[2].optimizer, GAMMA, TAU)[0]
+    np.testing.assert_array_equal(recomputed, reference.act(obs[2], noise))
+
+
+def test_ac_act_clipped_keeps_nan() -> None:
+    policy = _ac_policy(spaces.Box(-1, 1, (6,)))
+    learner = make_fused_ac_learner(policy, policy.optimizer, GAMMA, TAU)[0]
+    with torch.no_grad():
+        policy.action_net.bias[2] = float("nan")
+    learner.clear_cache()
+    low, high = np.full(6, -1, dtype=np.float32), np.full(6, 1, dtype=np.float32)
+    action, env_action = learner.act_clipped(np.zeros((1, 18), np.float32), np.full(6, 5.0), low, high)
+    assert np.isnan(action[2]) and np.isnan(env_action[0, 2])
+    assert np.all(np.abs(np.delete(env_action[0], 2)) <= 1.0)
+    with pytest.raises(ValueError, match="standard draws"):
+        learner.act(np.zeros((1, 18), np.float32), np.zeros(2))
+
+
 AC_CASES = [
     ("gaussian", ObGD, {}, N_STEPS),
     ("softmax", ObGD, {}, N_STEPS),

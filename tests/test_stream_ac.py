@@ -369,3 +369,56 @@ def test_policy_alone_saves_and_loads(tmp_path) -> None:
     obs = np.zeros((2, 4), dtype=np.float32)
     np.testing.assert_array_equal(policy.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
     assert policy.optimizer.param_groups[0]["lr"] == 1.0
+
+
+@pytest.mark.parametrize("backend", ["fused", "autograd"])
+def test_learn_in_pieces_equals_one_learn(backend: str) -> None:
+    """The draws of the next action are made after each update; split learn() calls still use them in order."""
+    runs = []
+    for pieces in ([300], [120, 1, 179]):
+        model = StreamAC("MlpPolicy", "Pendulum-v1", seed=4, backend=backend)
+        for steps in pieces:
+            model.learn(steps, reset_num_timesteps=False)
+        runs.append(_snapshot(model))
+    for key in runs[0]:
+        torch.testing.assert_close(runs[0][key], runs[1][key], rtol=0, atol=0)
+
+
+def test_a_callback_changing_the_weights_is_seen_by_the_next_action() -> None:
+    """An action prepared by the update is dropped when a callback rewrites the weights (set_parameters)."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    model = StreamAC("MlpPolicy", "Pendulum-v1", seed=0, backend="fused")
+    other = StreamAC("MlpPolicy", "Pendulum-v1", seed=1, backend="fused")
+    expected: list[np.ndarray] = []
+    seen: list[np.ndarray] = []
+
+    class Swap(BaseCallback):
+        def _on_step(self) -> bool:
+            if self.n_calls == 5:
+                assert model._pending_action is not None  # prepared by the update with the old weights
+                self.model.set_parameters(other.get_parameters())
+                reference = AutogradACLearner(model.policy, model.gamma, model.entropy_coef)
+                expected.append(reference.act(model._last_obs, model._pending_noise))
+            if self.n_calls == 6:
+                seen.append(self.locals["learner_action"].copy())
+            return True
+
+    model.learn(6, callback=Swap())
+    np.testing.assert_allclose(seen[0], expected[0], atol=1e-5)
+
+
+def test_step_statistics_means_across_folds() -> None:
+    from sb3_stream.common.base import StepStatistics
+
+    stats = StepStatistics(fold_every=7)
+    keys = ("a", "b")
+    rows = [(float(i), float(i * i)) for i in range(50)]
+    for row in rows[:30]:
+        stats.add_row(keys, row)
+    for a, b in rows[30:]:
+        stats.add(a=a, b=b)
+    means = stats.means()
+    assert means == pytest.approx({"a": np.mean([r[0] for r in rows]), "b": np.mean([r[1] for r in rows])})
+    stats.clear()
+    assert stats.means() == {}
