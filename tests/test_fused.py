@@ -262,15 +262,16 @@ def test_ac_prepared_next_action_is_the_acted_one(dist: str) -> None:
     obs = [rng.standard_normal((1, 18)).astype(np.float32)] * 3
     noise = rng.standard_normal(6) if continuous else rng.random(1)
     prepared: tuple[Any, Any] | None = None
-    for t in range(300):
+    for _ in range(300):
         if continuous:
             a0, e0 = learners[0].act_clipped(obs[0], noise, low, high)
             a1, e1 = learners[1].act_clipped(obs[1], noise, low, high)
+            np.testing.assert_array_equal(e1, e0)
             np.testing.assert_array_equal(e0, np.minimum(np.maximum(a0, low), high)[None])
         else:
             a0 = learners[0].act(obs[0], noise)
             a1 = learners[1].act(obs[1], noise)
-            e0 = e1 = a0[None]
+            e0 = a0[None]
         if prepared is None:
             assert not learners[2].prepared(obs[2])
             a2 = learners[2].act_clipped(obs[2], noise, low, high)[0] if continuous else learners[2].act(obs[2], noise)
