@@ -19,6 +19,9 @@ from sb3_stream.stream_ac.policies import CnnPolicy, MlpPolicy, StreamACPolicy
 
 SelfStreamAC = TypeVar("SelfStreamAC", bound="StreamAC")
 
+#: actions whose standard draws are taken from the generator at once
+_DRAW_BLOCK = 256
+
 #: per-update statistics logged as ``train/<key>`` (means between two log dumps)
 _STATISTICS = (
     "abs_td_error",
@@ -178,6 +181,9 @@ class StreamAC(StreamAlgorithm):
         self.critic_kappa = critic_kappa
         #: the draws of the next action (made after the last update; saved with the model)
         self._pending_noise: np.ndarray | None = None
+        #: a block of draws taken from ``rng`` and the index of the next unused row (saved with the model)
+        self._draw_block: np.ndarray | None = None
+        self._draw_index = 0
         #: the next action prepared by the learner for the observation ``_pending_obs`` (not saved)
         self._pending_action: tuple[np.ndarray, np.ndarray] | None = None
         self._pending_obs: np.ndarray | None = None
@@ -245,8 +251,18 @@ class StreamAC(StreamAlgorithm):
         return [*super()._excluded_save_params(), "_pending_action", "_pending_obs"]
 
     def _draw(self) -> np.ndarray:
-        """The standard draws of one action: ε ~ N(0, I) (Gaussian) or u ~ U[0, 1) (softmax)."""
-        return self.rng.standard_normal(self._action_dim) if self._continuous else self.rng.random(1)
+        """
+        The standard draws of one action: ε ~ N(0, I) (Gaussian) or u ~ U[0, 1) (softmax). They are
+        taken from ``rng`` in blocks of ``_DRAW_BLOCK`` actions (the same numbers, in the same order, as
+        one call per action); the rest of a block is saved with the model.
+        """
+        block, i = self._draw_block, self._draw_index
+        if block is None or i >= block.shape[0]:
+            shape = (_DRAW_BLOCK, self._action_dim)
+            block = self._draw_block = self.rng.standard_normal(shape) if self._continuous else self.rng.random(shape)
+            i = 0
+        self._draw_index = i + 1
+        return block[i]
 
     def _stream_step(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         # A ~ π(·|S, θ), unclipped for the update and clipped for the env. Each step's draws are made
