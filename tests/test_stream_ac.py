@@ -422,3 +422,18 @@ def test_step_statistics_means_across_folds() -> None:
     assert means == pytest.approx({"a": np.mean([r[0] for r in rows]), "b": np.mean([r[1] for r in rows])})
     stats.clear()
     assert stats.means() == {}
+
+
+@pytest.mark.parametrize("backend", ["fused", "autograd"])
+def test_training_continues_identically_after_save_and_load(tmp_path, backend: str) -> None:
+    """Weights, traces, statistics, the generator and its buffered draws all travel in the zip file."""
+    model = StreamAC("MlpPolicy", "Pendulum-v1", seed=2, backend=backend)
+    model.learn(333)
+    model.save(tmp_path / "model.zip")
+    loaded = StreamAC.load(tmp_path / "model.zip", env="Pendulum-v1", backend=backend)
+    model.set_env("Pendulum-v1")  # the same fresh environment for both
+    for m in (model, loaded):
+        m.get_env().seed(7)
+        m.learn(150, reset_num_timesteps=False)
+    for key, value in _snapshot(model).items():
+        torch.testing.assert_close(_snapshot(loaded)[key], value, rtol=0, atol=0)
