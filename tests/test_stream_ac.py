@@ -437,3 +437,25 @@ def test_training_continues_identically_after_save_and_load(tmp_path, backend: s
         m.learn(150, reset_num_timesteps=False)
     for key, value in _snapshot(model).items():
         torch.testing.assert_close(_snapshot(loaded)[key], value, rtol=0, atol=0)
+
+
+def test_weights_written_between_learn_calls_are_seen_by_the_next_action() -> None:
+    """Without callbacks the prepared action is trusted within one learn() call, never across calls."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    model = StreamAC("MlpPolicy", "Pendulum-v1", seed=0, backend="fused")
+    other = StreamAC("MlpPolicy", "Pendulum-v1", seed=1, backend="fused")
+    model.learn(5)
+    assert model._pending_action is not None and not model._pending_trusted
+    model.set_parameters(other.get_parameters())
+    reference = AutogradACLearner(model.policy, model.gamma, model.entropy_coef)
+    expected = reference.act(model._last_obs, model._pending_noise)
+    seen: list[np.ndarray] = []
+
+    class Record(BaseCallback):
+        def _on_step(self) -> bool:
+            seen.append(self.locals["learner_action"].copy())
+            return True
+
+    model.learn(1, callback=Record(), reset_num_timesteps=False)
+    np.testing.assert_allclose(seen[0], expected, atol=1e-5)

@@ -194,6 +194,9 @@ class StreamAlgorithm(BaseAlgorithm):
         self.learner: Any = None
         self.learner_backend: str | None = None
         self._step_stats = StepStatistics()
+        #: True inside learn() while no callback runs between two steps: the weights then change only in
+        #: ``_stream_update`` (lets an algorithm trust what it prepared for the next step without checks)
+        self._steps_unobserved = False
         if self.env is not None:
             self._check_spaces()
             self._wrap_stream_env()
@@ -325,7 +328,7 @@ class StreamAlgorithm(BaseAlgorithm):
         cast(StreamOptimizer, self.policy.optimizer).reset_traces()
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "learner", "_step_stats"]
+        return [*super()._excluded_save_params(), "learner", "_step_stats", "_steps_unobserved"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "policy.optimizer"], []
@@ -411,39 +414,42 @@ class StreamAlgorithm(BaseAlgorithm):
         check_inputs = not isinstance(self._vec_normalize_env, StreamNormalize)
         # learn(callback=None) without a progress bar: nothing observes the per-step callback calls
         idle_callback = isinstance(callback, ConvertCallback) and callback.callback is None
-        while self.num_timesteps < total_timesteps:
-            obs = self._last_obs
-            # ``actions`` is what callbacks see (as in SB3): the batch sent to the environment
-            learner_action, actions = self._stream_step(obs)  # type: ignore[arg-type]
-            new_obs, rewards, dones, infos = env.step(actions)
-            if check_inputs:
-                check_finite(np.asarray(new_obs), rewards)
-            self.num_timesteps += 1
-            done = bool(dones[0])
-            if done:
-                info = infos[0]
-                next_obs = info["terminal_observation"][None]
-                terminated = not info.get("TimeLimit.truncated", False)
-            else:
-                next_obs, terminated = new_obs, False
-            self._stream_update(obs, learner_action, float(rewards[0]), next_obs, terminated, done, new_obs)  # type: ignore[arg-type]
-            self._last_obs = new_obs  # type: ignore[assignment]
-            self._last_episode_starts = dones
-            self._current_progress_remaining = 1.0 - float(self.num_timesteps) / float(total_timesteps)
-            if not self._constant_lr:
-                self._update_learning_rate(self.policy.optimizer)
+        self._steps_unobserved = idle_callback
+        try:
+            while self.num_timesteps < total_timesteps:
+                obs = self._last_obs
+                # ``actions`` is what callbacks see (as in SB3): the batch sent to the environment
+                learner_action, actions = self._stream_step(obs)  # type: ignore[arg-type]
+                new_obs, rewards, dones, infos = env.step(actions)
+                if check_inputs:
+                    check_finite(np.asarray(new_obs), rewards)
+                self.num_timesteps += 1
+                done = bool(dones[0])
+                if done:
+                    info = infos[0]
+                    next_obs = info["terminal_observation"][None]
+                    terminated = not info.get("TimeLimit.truncated", False)
+                else:
+                    next_obs, terminated = new_obs, False
+                self._stream_update(obs, learner_action, float(rewards[0]), next_obs, terminated, done, new_obs)  # type: ignore[arg-type]
+                self._last_obs = new_obs  # type: ignore[assignment]
+                self._last_episode_starts = dones
+                self._current_progress_remaining = 1.0 - float(self.num_timesteps) / float(total_timesteps)
+                if not self._constant_lr:
+                    self._update_learning_rate(self.policy.optimizer)
 
-            if done:  # Monitor's "episode" info (and "is_success") only come with an episode end
-                self._update_info_buffer(infos, dones)
-                self._episode_num += 1
+                if done:  # Monitor's "episode" info (and "is_success") only come with an episode end
+                    self._update_info_buffer(infos, dones)
+                    self._episode_num += 1
 
-            if not idle_callback:
-                callback.update_locals(locals())
-                if not callback.on_step():
-                    break
-            if done and log_interval is not None and self._episode_num % log_interval == 0:
-                self.dump_logs()
-
+                if not idle_callback:
+                    callback.update_locals(locals())
+                    if not callback.on_step():
+                        break
+                if done and log_interval is not None and self._episode_num % log_interval == 0:
+                    self.dump_logs()
+        finally:
+            self._steps_unobserved = False
         callback.on_rollout_end()
         callback.on_training_end()
         return self

@@ -134,10 +134,12 @@ class ACLearner(ABC):
         """
         return self.update(obs, action, reward, next_obs, terminated, reset, next_act_obs), None, None
 
-    def prepared(self, obs: np.ndarray) -> bool:
+    def prepared(self, obs: np.ndarray, trusted: bool = False) -> bool:
         """
         Whether the action that :meth:`update_and_act` prepared for ``obs`` is still valid: the actor
         weights did not change since. ``False`` when none was prepared.
+
+        :param trusted: the caller guarantees that nothing wrote the weights since (skips the check)
         """
         return False
 

@@ -634,8 +634,8 @@ class FusedACLearner(ACLearner):
         next_index = np.array(int(self._info[self._k.I_INDEX]), dtype=np.int64)
         return info, next_index, next_index[None]
 
-    def prepared(self, obs: np.ndarray) -> bool:
-        valid = obs is self._act_obs and sum(map(_VERSION, self._actor_params)) == self._version
+    def prepared(self, obs: np.ndarray, trusted: bool = False) -> bool:
+        valid = obs is self._act_obs and (trusted or sum(map(_VERSION, self._actor_params)) == self._version)
         if valid:
             self._checked_obs = obs
         return valid

@@ -187,6 +187,8 @@ class StreamAC(StreamAlgorithm):
         #: the next action prepared by the learner for the observation ``_pending_obs`` (not saved)
         self._pending_action: tuple[np.ndarray, np.ndarray] | None = None
         self._pending_obs: np.ndarray | None = None
+        #: the prepared action is known to be valid (prepared in this learn() call, no callback since)
+        self._pending_trusted = False
         super().__init__(
             policy,
             env,
@@ -248,7 +250,7 @@ class StreamAC(StreamAlgorithm):
         )
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_pending_action", "_pending_obs"]
+        return [*super()._excluded_save_params(), "_pending_action", "_pending_obs", "_pending_trusted"]
 
     def _draw(self) -> np.ndarray:
         """
@@ -269,7 +271,7 @@ class StreamAC(StreamAlgorithm):
         # right after the previous update (so one learner call can also sample the action); the k-th
         # draw of ``rng`` always serves the k-th action, across learn() calls and save / load.
         pending = self._pending_action
-        if pending is not None and obs is self._pending_obs and self.learner.prepared(obs):
+        if pending is not None and obs is self._pending_obs and self.learner.prepared(obs, self._pending_trusted):
             self._pending_action = self._pending_obs = self._pending_noise = None
             return pending
         noise = self._pending_noise if self._pending_noise is not None else self._draw()
@@ -299,6 +301,8 @@ class StreamAC(StreamAlgorithm):
         self._pending_noise, self._pending_obs = noise, new_obs
         if next_action is not None:
             self._pending_action = (next_action, next_env_action)  # type: ignore[assignment]
+            # with no callback in this learn() call, nothing can write the weights before the next step
+            self._pending_trusted = self._steps_unobserved
         self._n_updates += 1
         self._step_stats.add_row(
             _STATISTICS,
@@ -322,11 +326,14 @@ class StreamAC(StreamAlgorithm):
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfStreamAC:
-        return super().learn(
-            total_timesteps=total_timesteps,
-            callback=callback,
-            log_interval=log_interval,
-            tb_log_name=tb_log_name,
-            reset_num_timesteps=reset_num_timesteps,
-            progress_bar=progress_bar,
-        )
+        try:
+            return super().learn(
+                total_timesteps=total_timesteps,
+                callback=callback,
+                log_interval=log_interval,
+                tb_log_name=tb_log_name,
+                reset_num_timesteps=reset_num_timesteps,
+                progress_bar=progress_bar,
+            )
+        finally:
+            self._pending_trusted = False  # user code may write the weights before the next learn()
