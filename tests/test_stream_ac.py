@@ -459,3 +459,22 @@ def test_weights_written_between_learn_calls_are_seen_by_the_next_action() -> No
 
     model.learn(1, callback=Record(), reset_num_timesteps=False)
     np.testing.assert_allclose(seen[0], expected, atol=1e-5)
+
+
+def test_hyperparameters_changed_by_a_callback_reach_the_fused_update() -> None:
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    model = StreamAC("MlpPolicy", "Pendulum-v1", seed=0, backend="fused")
+    frozen: dict[str, torch.Tensor] = {}
+
+    class Freeze(BaseCallback):
+        def _on_step(self) -> bool:
+            if self.n_calls == 20:
+                for group in self.model.policy.optimizer.param_groups:
+                    group["lr"] = 1e-30
+                frozen.update({k: v.clone() for k, v in self.model.policy.state_dict().items()})
+            return True
+
+    model.learn(60, callback=Freeze())
+    for key, value in model.policy.state_dict().items():
+        torch.testing.assert_close(value, frozen[key], rtol=0, atol=1e-20)

@@ -65,6 +65,9 @@ class ACLearner(ABC):
 
     #: short name of the implementation, logged at the start of training
     backend: ClassVar[str]
+    #: set by the algorithm while nothing can change the optimizer's group hyperparameters (no callback,
+    #: constant step size): a learner may then keep the values it read at its first update
+    fixed_hyperparameters: bool = False
 
     @abstractmethod
     def act(self, obs: np.ndarray, noise: np.ndarray) -> np.ndarray:

@@ -301,7 +301,8 @@ class FusedACLearner(ACLearner):
     critic is ``leaf_modules(policy.vf_features_extractor) + leaf_modules(policy.mlp_extractor.value_net)``
     then ``policy.value_net``. Each network must be one parameter group of ``optimizer`` (extra parameters
     of a group get no gradient, as with autograd); hyperparameters (``lr``, ``gamma``, ``lamda``, ``kappa``,
-    and ``beta2``, ``eps``, ``bias_correction`` for Adaptive ObGD) are read from the groups at every update.
+    and ``beta2``, ``eps``, ``bias_correction`` for Adaptive ObGD) are read from the groups at every update,
+    unless the algorithm sets :attr:`fixed_hyperparameters` (nothing can change them then).
 
     The actor's forward pass of one observation is kept in the kernels' workspace: :meth:`act` leaves it for
     :meth:`update` on the *same observation array*, and :meth:`update` computes it for ``next_act_obs`` with
@@ -678,7 +679,8 @@ class FusedACLearner(ACLearner):
         status = k.ac_update(
             self._actor.net, self._critic.net, x, x_next, x_act, draws, low, high, self._action, env_action,
             action_f, action_i, self._dist, float(reward), 1 if terminated else 0, 1 if reset else 0, ready,
-            self._hyperparameters(), self._info,
+            self._hp if self.fixed_hyperparameters and self._hp_key is not None else self._hyperparameters(),
+            self._info,
         )  # fmt: skip
         delta, entropy, scale_a, scale_c, norm_a, norm_c = self._info.tolist()[:6]
         if status == k.BAD_DELTA:

@@ -292,7 +292,9 @@ class StreamAC(StreamAlgorithm):
         new_obs: np.ndarray,
     ) -> None:
         noise = self._draw()  # for the next action (on ``new_obs``)
-        info, next_action, next_env_action = self.learner.update_and_act(
+        learner = self.learner
+        learner.fixed_hyperparameters = self._steps_unobserved and self._constant_lr
+        info, next_action, next_env_action = learner.update_and_act(
             obs, action, reward, next_obs, terminated, done, new_obs, noise, self._action_low, self._action_high
         )
         delta, entropy, actor_scale, critic_scale, trace_norm = info
