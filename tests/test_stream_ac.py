@@ -478,3 +478,34 @@ def test_hyperparameters_changed_by_a_callback_reach_the_fused_update() -> None:
     model.learn(60, callback=Freeze())
     for key, value in model.policy.state_dict().items():
         torch.testing.assert_close(value, frozen[key], rtol=0, atol=1e-20)
+
+
+def test_fused_statistics_sums_equal_the_per_update_values(monkeypatch) -> None:
+    """The fused kernel sums the logged statistics itself; they equal the means of the updates' reports."""
+    from sb3_stream.fused.learners import FusedACLearner
+
+    reports: list[tuple[float, ...]] = []
+    original = FusedACLearner.update_and_act
+
+    def spy(self, *args, **kwargs):
+        out = original(self, *args, **kwargs)
+        reports.append(tuple(out[0]))
+        return out
+
+    monkeypatch.setattr(FusedACLearner, "update_and_act", spy)
+    model = StreamAC("MlpPolicy", "Pendulum-v1", seed=0, backend="fused")
+    model.learn(150)
+    model.learn(100, reset_num_timesteps=False)  # the first learner's sums are kept when it is replaced
+    model._collect_learner_statistics()
+    means = model._step_stats.means()
+    r = np.array(reports)
+    expected = {
+        "abs_td_error": np.abs(r[:, 0]).mean(),
+        "entropy": r[:, 1].mean(),
+        "actor_scaled_fraction": (r[:, 2] < 1).mean(),
+        "actor_step_scale": r[:, 2].mean(),
+        "critic_scaled_fraction": (r[:, 3] < 1).mean(),
+        "critic_step_scale": r[:, 3].mean(),
+    }
+    assert model._step_stats.count == len(reports) == 250
+    assert means == pytest.approx(expected, rel=1e-9)

@@ -72,6 +72,13 @@ class StepStatistics:
         if len(rows) >= self.fold_every:
             self._fold()
 
+    def add_sums(self, keys: tuple[str, ...], count: int, sums: tuple[float, ...]) -> None:
+        """Add ``count`` rows given by their sums (``sums[i]`` for ``keys[i]``)."""
+        self._fold()
+        for key, value in zip(keys, sums, strict=True):
+            self.sums[key] = self.sums.get(key, 0.0) + value
+        self.count += count
+
     def _fold(self) -> None:
         rows = self._rows
         if rows:
@@ -285,8 +292,7 @@ class StreamAlgorithm(BaseAlgorithm):
         from stable_baselines3.common.base_class import maybe_make_env
 
         venv = self._wrap_env(maybe_make_env(env, self.verbose), self.verbose)
-        if self.learner is not None:
-            self.learner = None
+        self._retire_learner()
         previous_space = self.observation_space
         self.env = venv
         self._wrap_stream_env()
@@ -316,7 +322,12 @@ class StreamAlgorithm(BaseAlgorithm):
         :return: the learner and a message explaining the choice (logged)
         """
 
+    def _retire_learner(self) -> None:
+        """Drop the learner (a new one is built by the next ``learn()``)."""
+        self.learner = None
+
     def _build_learner(self) -> None:
+        self._retire_learner()
         self.learner, reason = self._make_learner(self.backend)
         self.learner_backend = self.learner.backend
         if self.verbose >= 1:

@@ -68,6 +68,8 @@ class ACLearner(ABC):
     #: set by the algorithm while nothing can change the optimizer's group hyperparameters (no callback,
     #: constant step size): a learner may then keep the values it read at its first update
     fixed_hyperparameters: bool = False
+    #: the learner sums the statistics of its updates itself (see :meth:`pop_statistics`)
+    accumulates_statistics: ClassVar[bool] = False
 
     @abstractmethod
     def act(self, obs: np.ndarray, noise: np.ndarray) -> np.ndarray:
@@ -136,6 +138,14 @@ class ACLearner(ABC):
             :meth:`prepared` says so.
         """
         return self.update(obs, action, reward, next_obs, terminated, reset, next_act_obs), None, None
+
+    def pop_statistics(self) -> tuple[int, tuple[float, ...]]:
+        """
+        The number of successful updates since the last call and the sums over them of ``|δ|``, the entropy,
+        ``[actor_scale < 1]``, ``actor_scale``, ``[critic_scale < 1]`` and ``critic_scale``; then starts
+        again from zero. ``(0, ())`` for a learner that does not accumulate them.
+        """
+        return 0, ()
 
     def prepared(self, obs: np.ndarray, trusted: bool = False) -> bool:
         """

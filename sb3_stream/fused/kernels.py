@@ -127,6 +127,16 @@ HP_EPS = 4
 HP_BC = 5
 AC_HP = 14
 
+#: layout of the float64 statistics sums of ac_update: the count, then the sums in ACLearner.pop_statistics order
+S_COUNT = 0
+S_ABS_DELTA = 1
+S_ENTROPY = 2
+S_SCALED_A = 3
+S_SCALE_A = 4
+S_SCALED_C = 5
+S_SCALE_C = 6
+AC_STATS = 8
+
 #: layout of the float64 info array written by the update kernels
 I_DELTA = 0
 I_ENTROPY = 1
@@ -1100,7 +1110,7 @@ def _actor_seed(anet: np.ndarray, dist: int, action_f: np.ndarray, action_i: int
 @_jit(
     "int64(int64[::1], int64[::1], float32[::1], float32[::1], float32[::1], float64[::1], float32[::1], float32[::1],"
     " float32[::1], float32[:, ::1], float32[::1], int64, int64, float64, int64, int64, int64, float64[::1],"
-    " float64[::1])"
+    " float64[::1], float64[::1])"
 )
 def ac_update(
     anet: np.ndarray,
@@ -1122,11 +1132,12 @@ def ac_update(
     actor_ready: int,
     hp: np.ndarray,
     info: np.ndarray,
+    stats: np.ndarray,
 ) -> int:
     """
     One Stream AC(λ) step for the actor program ``anet`` and the critic program ``cnet`` (see
     :class:`sb3_stream.fused.learners.FusedACLearner`) with the hyperparameters ``hp`` (layout ``HP_*``);
-    fills ``info`` and returns a status code.
+    fills ``info``, adds a successful update to the sums ``stats`` (layout ``S_*``) and returns a status code.
     ``actor_ready`` = 1 reuses the actor forward pass of ``x`` left in slot 0 by :func:`ac_act` (or by the
     previous update). After a successful update, when ``x_act`` (the next observation to act on) is not
     empty, its actor forward pass with the new weights is left in slot 0 and, when ``noise`` is not empty,
@@ -1186,6 +1197,13 @@ def ac_update(
     rs = reset != 0
     _apply(anet, 0, dec_a, np.float32(lr_a * scale_a * delta), rs, delta, beta2_a, eps_a, bc_a)
     _apply(cnet, cbase, dec_c, np.float32(lr_c * scale_c * delta), rs, delta, beta2_c, eps_c, bc_c)
+    stats[S_COUNT] += 1.0
+    stats[S_ABS_DELTA] += abs(delta)
+    stats[S_ENTROPY] += info[I_ENTROPY]
+    stats[S_SCALED_A] += 1.0 if scale_a < 1.0 else 0.0
+    stats[S_SCALE_A] += scale_a
+    stats[S_SCALED_C] += 1.0 if scale_c < 1.0 else 0.0
+    stats[S_SCALE_C] += scale_c
     if x_act.shape[0] > 0:
         _forward(anet, 0, x_act)
         if noise.shape[0] > 0:

@@ -322,6 +322,7 @@ class FusedACLearner(ACLearner):
     """
 
     backend: ClassVar[str] = "fused"
+    accumulates_statistics: ClassVar[bool] = True
 
     def __init__(
         self,
@@ -395,6 +396,7 @@ class FusedACLearner(ACLearner):
         # update() unpacks the first six info fields in this order
         assert tuple(range(6)) == (k.I_DELTA, k.I_ENTROPY, k.I_SCALE_A, k.I_SCALE_C, k.I_BNORM_A, k.I_BNORM_C)
         self._info = np.zeros(k.INFO, dtype=np.float64)
+        self._stats = np.zeros(k.AC_STATS, dtype=np.float64)
         self._hp = np.zeros(self._k.AC_HP, dtype=np.float64)
         self._hp[self._k.HP_GAMMA] = self.gamma
         self._hp[self._k.HP_TAU] = self.entropy_coef
@@ -635,6 +637,12 @@ class FusedACLearner(ACLearner):
         next_index = np.array(int(self._info[self._k.I_INDEX]), dtype=np.int64)
         return info, next_index, next_index[None]
 
+    def pop_statistics(self) -> tuple[int, tuple[float, ...]]:
+        k, sums = self._k, self._stats.tolist()
+        self._stats[:] = 0.0
+        order = (k.S_ABS_DELTA, k.S_ENTROPY, k.S_SCALED_A, k.S_SCALE_A, k.S_SCALED_C, k.S_SCALE_C)
+        return int(sums[k.S_COUNT]), tuple(sums[i] for i in order)
+
     def prepared(self, obs: np.ndarray, trusted: bool = False) -> bool:
         valid = obs is self._act_obs and (trusted or sum(map(_VERSION, self._actor_params)) == self._version)
         if valid:
@@ -680,7 +688,7 @@ class FusedACLearner(ACLearner):
             self._actor.net, self._critic.net, x, x_next, x_act, draws, low, high, self._action, env_action,
             action_f, action_i, self._dist, float(reward), 1 if terminated else 0, 1 if reset else 0, ready,
             self._hp if self.fixed_hyperparameters and self._hp_key is not None else self._hyperparameters(),
-            self._info,
+            self._info, self._stats,
         )  # fmt: skip
         delta, entropy, scale_a, scale_c, norm_a, norm_c = self._info.tolist()[:6]
         if status == k.BAD_DELTA:

@@ -306,12 +306,25 @@ class StreamAC(StreamAlgorithm):
             # with no callback in this learn() call, nothing can write the weights before the next step
             self._pending_trusted = self._steps_unobserved
         self._n_updates += 1
-        self._step_stats.add_row(
-            _STATISTICS,
-            (abs(delta), entropy, float(actor_scale < 1.0), actor_scale, float(critic_scale < 1.0), critic_scale),
-        )
+        if not learner.accumulates_statistics:
+            self._step_stats.add_row(
+                _STATISTICS,
+                (abs(delta), entropy, float(actor_scale < 1.0), actor_scale, float(critic_scale < 1.0), critic_scale),
+            )
+
+    def _collect_learner_statistics(self) -> None:
+        """Move the sums kept by the learner (fused kernels) into the step statistics."""
+        if self.learner is not None and self.learner.accumulates_statistics:
+            count, sums = self.learner.pop_statistics()
+            if count:
+                self._step_stats.add_sums(_STATISTICS, count, sums)
+
+    def _retire_learner(self) -> None:
+        self._collect_learner_statistics()
+        super()._retire_learner()
 
     def _record_step_statistics(self) -> None:
+        self._collect_learner_statistics()
         means = self._step_stats.means()
         if self._continuous and "entropy" in means:
             # H = Σ_i (½ + ½ log 2π + log σ_i): the geometric mean of σ follows from the mean entropy
