@@ -64,11 +64,6 @@ _F64 = np.dtype(np.float64)
 _VERSION = operator.attrgetter("_version")
 
 
-def _ac_info(values: tuple[float, float, float, float, float]) -> ACUpdateInfo:
-    """``ACUpdateInfo(*values)`` without the Python-level ``__new__`` of a NamedTuple."""
-    return tuple.__new__(ACUpdateInfo, values)  # type: ignore[type-var]
-
-
 _KERNELS: ModuleType | None = None
 _KERNEL_ERROR: str | None = None
 _COMPILE_SECONDS = 0.0
@@ -671,7 +666,15 @@ class FusedACLearner(ACLearner):
         ready = 1 if obs is self._checked_obs and obs is self._act_obs else 0
         self._act_obs = self._checked_obs = None
         x = self._input_x if obs is self._input_obs else self._input(obs)
-        x_next = x if terminated else self._input(next_obs)
+        if terminated:
+            x_next = x
+        elif next_obs.__class__ is np.ndarray and next_obs.dtype is _F32 and next_obs.size == self._in_size:
+            x_next = next_obs.reshape(-1)  # a view when C-contiguous (the usual VecEnv batch of one)
+            if not x_next.flags.c_contiguous:
+                x_next = np.ascontiguousarray(x_next)
+            self._input_obs, self._input_x = next_obs, x_next
+        else:
+            x_next = self._input(next_obs)
         if next_act_obs is None:
             x_act = self._no_input
         else:
@@ -692,7 +695,7 @@ class FusedACLearner(ACLearner):
         )  # fmt: skip
         delta, entropy, scale_a, scale_c, norm_a, norm_c = self._info.tolist()[:6]
         if status == k.BAD_DELTA:
-            return _ac_info((delta, entropy, math.nan, math.nan, math.nan))
+            return tuple.__new__(ACUpdateInfo, (delta, entropy, math.nan, math.nan, math.nan))  # type: ignore[type-var]
         scales, norms = opt.last_step_scale, opt.last_trace_norm  # type: ignore[attr-defined]
         scales[self._group_a], norms[self._group_a] = scale_a, norm_a
         scales[self._group_c], norms[self._group_c] = scale_c, norm_c
@@ -702,7 +705,7 @@ class FusedACLearner(ACLearner):
                 trace_norm = math.inf  # a bound overflowed: report the divergence
         elif next_act_obs is not None:
             self._act_obs = next_act_obs  # its actor forward pass, with the new weights, is in slot 0
-        return _ac_info((delta, entropy, scale_a, scale_c, trace_norm))
+        return tuple.__new__(ACUpdateInfo, (delta, entropy, scale_a, scale_c, trace_norm))  # type: ignore[type-var]
 
 
 # ---------------------------------------------------------------------------------------------------------------
