@@ -110,6 +110,10 @@ class StreamAC(StreamAlgorithm):
     ObGD on θ (κ = ``actor_kappa``) and on w (κ = ``critic_kappa``) with the same δ; both traces are
     zeroed after the update of an episode's last step.
 
+    ``A ~ π(·|S′, θ)`` for the next step is sampled right after the update, with the new weights (the fused
+    backend does both in one kernel call); its standard draws come from ``rng`` (saved with the model), the
+    k-th draw serving the k-th action.
+
     Defaults are the paper's agent: 128×128 LayerNorm networks, SparseInit 90%, α = 1, γ = 0.99,
     λ = 0.8, κ_π = 3, κ_v = 2, τ = 0.01, Welford observation normalization, reward scaling and the
     time feature (for time-limited environments).
