@@ -16,7 +16,8 @@ Contract shared by all learners:
 - An implementation may reuse the forward pass of an earlier call on the *same array object* as long
   as the weights did not change in between (the algorithms never modify observation arrays in place).
   ``ACLearner.update`` is told the observation of the next ``act`` call, so that a learner can run
-  that forward pass with the new weights in the same call.
+  that forward pass with the new weights in the same call; ``ACLearner.update_and_act`` also samples
+  the next action from it (one call per step).
 """
 
 from __future__ import annotations
