@@ -62,8 +62,6 @@ VERIFY_TOLERANCE = 1e-5
 _F32 = np.dtype(np.float32)
 _F64 = np.dtype(np.float64)
 _VERSION = operator.attrgetter("_version")
-
-
 _KERNELS: ModuleType | None = None
 _KERNEL_ERROR: str | None = None
 _COMPILE_SECONDS = 0.0
@@ -392,23 +390,24 @@ class FusedACLearner(ACLearner):
         assert tuple(range(6)) == (k.I_DELTA, k.I_ENTROPY, k.I_SCALE_A, k.I_SCALE_C, k.I_BNORM_A, k.I_BNORM_C)
         self._info = np.zeros(k.INFO, dtype=np.float64)
         self._stats = np.zeros(k.AC_STATS, dtype=np.float64)
-        self._hp = np.zeros(self._k.AC_HP, dtype=np.float64)
-        self._hp[self._k.HP_GAMMA] = self.gamma
-        self._hp[self._k.HP_TAU] = self.entropy_coef
+        self._hp = np.zeros(k.AC_HP, dtype=np.float64)
+        self._hp[k.HP_GAMMA] = self.gamma
+        self._hp[k.HP_TAU] = self.entropy_coef
         self._hp_key: tuple[Any, ...] | None = None
-        self._action = np.zeros(self._action_dim if self._dist == self._k.GAUSSIAN else 1, dtype=np.float32)
+        self._gaussian = self._dist == k.GAUSSIAN
+        #: the sampled action (Gaussian), one standard draw per entry
+        self._action = np.zeros(self._action_dim if self._gaussian else 1, dtype=np.float32)
         self._no_action = np.zeros(1, dtype=np.float32)
         self._no_input = np.zeros(0, dtype=np.float32)
         self._no_env_action = np.zeros((1, 0), dtype=np.float32)
         self._no_draws = np.zeros(0, dtype=np.float64)
-        self._gaussian = self._dist == self._k.GAUSSIAN
         #: the last action returned by act (known to be a valid float32 vector)
         self._last_action: np.ndarray | None = None
         #: the clipping bounds of act_clipped, as given and as kernel inputs
         self._low_src: np.ndarray | None = None
         self._high_src: np.ndarray | None = None
         self._low = self._high = self._no_input
-        self._n_draws = self._action_dim if self._dist == self._k.GAUSSIAN else 1
+        self._n_draws = self._action.shape[0]
         self._actor_params = params_a
         #: the observation whose actor forward pass is in the kernels' slot 0, and the actor's torch version
         #: counters when it was computed
@@ -542,16 +541,21 @@ class FusedACLearner(ACLearner):
             return action
         return np.array(index, dtype=np.int64)
 
+    def _bounds(self, low: np.ndarray, high: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The clipping bounds as kernel inputs (converted once per pair of bound arrays)."""
+        if low is not self._low_src or high is not self._high_src:
+            self._low, self._high = _as_input(low, self._action_dim), _as_input(high, self._action_dim)
+            self._low_src, self._high_src = low, high
+        return self._low, self._high
+
     def act_clipped(
         self, obs: np.ndarray, noise: np.ndarray, low: np.ndarray, high: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
         if not self._gaussian:
             raise TypeError("act_clipped is for Gaussian (Box action space) policies")
-        if low is not self._low_src or high is not self._high_src:
-            self._low, self._high = _as_input(low, self._action_dim), _as_input(high, self._action_dim)
-            self._low_src, self._high_src = low, high
+        lo, hi = self._bounds(low, high)
         env_action = np.empty((1, self._action_dim), dtype=np.float32)
-        self._sample(obs, noise, self._low, self._high, env_action)
+        self._sample(obs, noise, lo, hi, env_action)
         self._last_action = action = self._action.copy()
         return action, env_action
 
@@ -618,10 +622,7 @@ class FusedACLearner(ACLearner):
             lo = hi = self._no_input
             env_action = self._no_env_action
         else:
-            if low is not self._low_src or high is not self._high_src:
-                self._low, self._high = _as_input(low, self._action_dim), _as_input(high, self._action_dim)
-                self._low_src, self._high_src = low, high
-            lo, hi = self._low, self._high
+            lo, hi = self._bounds(low, high)
             env_action = np.empty((1, self._action_dim), dtype=np.float32)
         info = self._update(obs, action, reward, next_obs, terminated, reset, next_act_obs, draws, lo, hi, env_action)
         if self._act_obs is not next_act_obs:  # not updated (divergence)
@@ -639,7 +640,7 @@ class FusedACLearner(ACLearner):
         return int(sums[k.S_COUNT]), tuple(sums[i] for i in order)
 
     def prepared(self, obs: np.ndarray, trusted: bool = False) -> bool:
-        valid = obs is self._act_obs and (trusted or sum(map(_VERSION, self._actor_params)) == self._version)
+        valid = obs is self._act_obs and (trusted or self._actor_version() == self._version)
         if valid:
             self._checked_obs = obs
         return valid
@@ -665,20 +666,9 @@ class FusedACLearner(ACLearner):
         # reuse the actor forward pass of ``obs`` if act() or prepared() just checked it
         ready = 1 if obs is self._checked_obs and obs is self._act_obs else 0
         self._act_obs = self._checked_obs = None
-        x = self._input_x if obs is self._input_obs else self._input(obs)
-        if terminated:
-            x_next = x
-        elif next_obs.__class__ is np.ndarray and next_obs.dtype is _F32 and next_obs.size == self._in_size:
-            x_next = next_obs.reshape(-1)  # a view when C-contiguous (the usual VecEnv batch of one)
-            if not x_next.flags.c_contiguous:
-                x_next = np.ascontiguousarray(x_next)
-            self._input_obs, self._input_x = next_obs, x_next
-        else:
-            x_next = self._input(next_obs)
-        if next_act_obs is None:
-            x_act = self._no_input
-        else:
-            x_act = self._input_x if next_act_obs is self._input_obs else self._input(next_act_obs)
+        x = self._input(obs)
+        x_next = x if terminated else self._input(next_obs)
+        x_act = self._no_input if next_act_obs is None else self._input(next_act_obs)
         if self._gaussian:
             action_f = action if action is self._last_action else _as_input(np.asarray(action), self._action_dim)
             action_i = 0
