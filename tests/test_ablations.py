@@ -19,7 +19,7 @@ from stable_baselines3.common.vec_env import unwrap_vec_normalize
 
 from sb3_stream import AdaptiveObGD, ObGD, StreamAC, StreamQ, StreamSARSA
 from sb3_stream.common.layers import LayerNormLeakyReLU, LeakyReLU
-from sb3_stream.common.normalize import StreamNormalize
+from sb3_stream.common.normalize import StreamNormalize, VecScaleReward, VecTimeFeature
 from sb3_stream.common.optim import TRACE_KEY
 from sb3_stream.experiments import GRIDS_DIR
 from sb3_stream.experiments.sweep import load_grid
@@ -133,27 +133,28 @@ def test_normalization_switches(cls: type, env_id: str) -> None:
     raw_obs, _ = raw.reset(seed=0)
 
     off = make(cls, env_id, normalize_observations=False, scale_rewards=False, time_feature=False)
-    assert unwrap_vec_normalize(off.env) is None
+    assert not isinstance(off.env, (VecScaleReward, VecTimeFeature))
     off.env.seed(0)
-    np.testing.assert_array_equal(off.env.reset()[0], raw_obs.astype(np.float32))
+    np.testing.assert_array_equal(off.env.reset()[0], raw_obs)
+    assert not off.policy.obs_normalizer.enabled
+    x = torch.as_tensor(raw_obs[None])
+    torch.testing.assert_close(off.policy.obs_normalizer(x), x.float(), rtol=0, atol=0)  # the identity
 
     # the time feature alone: the observation is the raw one plus t/T − ½
     timed = make(cls, env_id, normalize_observations=False, scale_rewards=False, time_feature=True)
-    wrapper = unwrap_vec_normalize(timed.env)
-    assert isinstance(wrapper, StreamNormalize) and not wrapper.norm_obs and not wrapper.norm_reward
+    assert isinstance(timed.env, VecTimeFeature) and timed.policy.obs_normalizer.time_feature
     timed.env.seed(0)
     obs = timed.env.reset()[0]
-    np.testing.assert_allclose(obs[:-1], raw_obs, rtol=1e-6)
+    np.testing.assert_array_equal(obs[:-1], raw_obs)
     assert obs[-1] == pytest.approx(-0.5)
 
     on = make(cls, env_id)
-    wrapper = unwrap_vec_normalize(on.env)
-    assert isinstance(wrapper, StreamNormalize) and wrapper.norm_obs and wrapper.norm_reward
-    on.env.seed(0)
-    first = on.env.reset()[0]
-    assert not np.allclose(first[: raw_obs.shape[0]], raw_obs)  # normalized (first sample: x − μ = 0)
+    assert isinstance(on.env, VecScaleReward) and on.policy.obs_normalizer.enabled
     on.learn(50)
-    assert wrapper.ret_rms.count == 50 and wrapper.obs_rms.count > 50
+    assert on.reward_scaler.ret_rms.count == 50 and int(on.policy.obs_normalizer.count) > 50
+    normalized = on.policy.obs_normalizer(torch.as_tensor(raw_obs[None]))
+    assert not np.allclose(normalized.numpy()[0, : raw_obs.shape[0]], raw_obs)
+    assert unwrap_vec_normalize(on.env) is None
 
 
 def test_reward_scaling_switch_changes_the_rewards_only() -> None:

@@ -18,8 +18,9 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from sb3_stream import DivergenceError, StreamAC, StreamNormalize
+from sb3_stream import DivergenceError, StreamAC
 from sb3_stream.common.layers import LayerNormLeakyReLU
+from sb3_stream.common.normalize import VecScaleReward, VecTimeFeature
 from sb3_stream.common.optim import TRACE_KEY, AdaptiveObGD, ObGD
 from sb3_stream.stream_ac import AutogradACLearner
 
@@ -139,8 +140,10 @@ def test_discrete_update_uses_softmax_entropy_and_same_delta() -> None:
 def test_paper_defaults_and_wrapping() -> None:
     model = StreamAC("MlpPolicy", "Pendulum-v1")
     policy = model.policy
-    assert isinstance(model.get_env(), StreamNormalize)
+    env = model.get_env()
+    assert isinstance(env, VecScaleReward) and isinstance(env.venv, VecTimeFeature)  # rewards scaled, time feature
     assert model.observation_space.shape == (4,)  # 3 + time feature
+    assert policy.obs_normalizer.enabled and policy.obs_normalizer.time_feature  # observations: inside the policy
     assert isinstance(policy.optimizer, ObGD)
     assert [g["kappa"] for g in policy.optimizer.param_groups] == [3.0, 2.0]
     assert all(g["lr"] == 1.0 and g["gamma"] == 0.99 and g["lamda"] == 0.8 for g in policy.optimizer.param_groups)
@@ -176,11 +179,13 @@ def test_termination_vs_truncation_is_passed_to_the_update(monkeypatch) -> None:
 
 
 def test_sb3_callbacks_progress_bar_and_evaluation(tmp_path) -> None:
-    model = StreamAC("MlpPolicy", "CartPole-v1", seed=0, tensorboard_log=str(tmp_path / "tb"))
+    model = StreamAC("MlpPolicy", "CartPole-v1", seed=0, time_feature=False, tensorboard_log=str(tmp_path / "tb"))
     eval_env = model.wrap_eval_env("CartPole-v1")
     callbacks = [
         EvalCallback(eval_env, eval_freq=100, n_eval_episodes=2, log_path=str(tmp_path / "eval"), warn=False),
         CheckpointCallback(save_freq=150, save_path=str(tmp_path / "ckpt"), save_vecnormalize=True),
+        # a plain env works too: the policy normalizes, and CartPole's time feature is off here
+        EvalCallback(gym.make("CartPole-v1"), eval_freq=100, n_eval_episodes=1, warn=False),
     ]
     model.learn(400, callback=callbacks, progress_bar=True, log_interval=2)
     assert model.num_timesteps == 400
@@ -189,9 +194,9 @@ def test_sb3_callbacks_progress_bar_and_evaluation(tmp_path) -> None:
         "rl_model_150_steps.zip",
         "rl_model_300_steps.zip",
     ]
-    assert (tmp_path / "ckpt" / "rl_model_vecnormalize_150_steps.pkl").exists()
-    # EvalCallback synchronised the normalization statistics into the evaluation env
-    assert eval_env.obs_rms.count > 0
+    # the observation statistics are in the model zip: there is no VecNormalize to save or to synchronise
+    assert model.get_vec_normalize_env() is None
+    assert not (tmp_path / "ckpt" / "rl_model_vecnormalize_150_steps.pkl").exists()
     events = list((tmp_path / "tb").rglob("events.out.tfevents.*"))
     assert events
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -234,11 +239,10 @@ def test_save_load_round_trip(tmp_path, env_id: str) -> None:
     loaded = StreamAC.load(tmp_path / "model.zip", env=env_id)
     for key, value in _snapshot(model).items():
         torch.testing.assert_close(_snapshot(loaded)[key], value, rtol=0, atol=0)
-    norm, norm2 = model.get_env(), loaded.get_env()
-    assert isinstance(norm2, StreamNormalize)
-    np.testing.assert_array_equal(norm.obs_rms.mean, norm2.obs_rms.mean)
-    np.testing.assert_array_equal(norm.obs_rms.p, norm2.obs_rms.p)
-    assert norm.ret_rms.count == norm2.ret_rms.count
+    # the observation statistics are policy buffers (compared above); the reward scaler comes back too
+    assert int(loaded.policy.obs_normalizer.count) == int(model.policy.obs_normalizer.count) > 230
+    assert loaded.reward_scaler.ret_rms.count == model.reward_scaler.ret_rms.count == 230
+    assert float(loaded.reward_scaler.ret_rms.p) == float(model.reward_scaler.ret_rms.p)
     assert loaded.num_timesteps == model.num_timesteps and loaded._episode_num == model._episode_num
     assert loaded.rng.bit_generator.state == model.rng.bit_generator.state
     obs = np.random.default_rng(1).normal(size=(5, *model.observation_space.shape)).astype(np.float32)
@@ -273,7 +277,7 @@ def test_adaptive_obgd_and_switches_build() -> None:
     model = StreamAC("MlpPolicy", "Pendulum-v1", optimizer="AdaptiveObGD", normalize_observations=False, seed=0)
     assert isinstance(model.policy.optimizer, AdaptiveObGD)
     model.learn(50)
-    assert model.get_env().norm_obs is False
+    assert not model.policy.obs_normalizer.enabled and int(model.policy.obs_normalizer.count) == 0
 
 
 class _BadEnv(gym.Env):
@@ -472,11 +476,11 @@ def test_hyperparameters_changed_by_a_callback_reach_the_fused_update() -> None:
             if self.n_calls == 20:
                 for group in self.model.policy.optimizer.param_groups:
                     group["lr"] = 1e-30
-                frozen.update({k: v.clone() for k, v in self.model.policy.state_dict().items()})
+                frozen.update({k: v.clone() for k, v in self.model.policy.named_parameters()})
             return True
 
     model.learn(60, callback=Freeze())
-    for key, value in model.policy.state_dict().items():
+    for key, value in model.policy.named_parameters():  # the observation statistics keep learning
         torch.testing.assert_close(value, frozen[key], rtol=0, atol=1e-20)
 
 

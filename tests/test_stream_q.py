@@ -420,10 +420,11 @@ def test_save_load_round_trip(tmp_path: Any, backend: str) -> None:
     assert loaded.rng.bit_generator.state == model.rng.bit_generator.state
     assert_tensors_close(weights(loaded), weights(model), atol=0.0)
     assert_tensors_close(traces(loaded), traces(model), atol=0.0)
-    norm, loaded_norm = model.normalization_env, loaded.normalization_env
-    assert norm is not None and loaded_norm is not None
-    np.testing.assert_array_equal(loaded_norm.obs_rms.mean, norm.obs_rms.mean)
-    assert loaded_norm.ret_rms.count == norm.ret_rms.count
+    norm, loaded_norm = model.policy.obs_normalizer, loaded.policy.obs_normalizer
+    assert int(loaded_norm.count) == int(norm.count) > 300
+    np.testing.assert_array_equal(loaded_norm.mean.numpy(), norm.mean.numpy())
+    np.testing.assert_array_equal(loaded_norm.p.numpy(), norm.p.numpy())
+    assert loaded.reward_scaler.ret_rms.count == model.reward_scaler.ret_rms.count == 300
     obs = np.random.default_rng(1).normal(size=(16, 4)).astype(np.float32)
     np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
 

@@ -59,9 +59,7 @@ def cycle_values(c: np.ndarray, gamma: float) -> np.ndarray:
 
 
 def phase_predictions(model: StreamTD, K: int) -> np.ndarray:
-    norm = model.normalization_env
-    assert norm is not None
-    return model.predict_value(norm.normalize_obs(np.eye(K, dtype=np.float32)))
+    return model.predict_value(np.eye(K, dtype=np.float32))  # the env's own observations
 
 
 # ---------------------------------------------------------------------------------------------- known answers
@@ -85,9 +83,10 @@ def test_constant_cumulant_gives_c_over_one_minus_gamma() -> None:
     model.learn(10_000, log_interval=None)
     predictions = phase_predictions(model, env.K)
     np.testing.assert_allclose(predictions, 200.0, rtol=0.02)
-    # the cumulant replaced the reward below the normalization (so it was scaled like a reward)
-    assert model.normalization_env is not None
-    np.testing.assert_array_equal(model.normalization_env.old_reward, [2.0])
+    # the cumulant replaced the reward below the reward scaling (so it was scaled like a reward): the
+    # scaler's trace u ← γ(1−T)u + c saw every step and restarted at c = 2 on the last one (an episode end)
+    assert model.reward_scaler is not None and model.reward_scaler.ret_rms.count == 10_000
+    assert float(model.reward_scaler.returns[0]) == 2.0
 
 
 # ---------------------------------------------------------------------------------------------- cumulants
@@ -158,12 +157,11 @@ def test_sb3_model_behavior_policy_and_random_behavior() -> None:
     model = StreamTD("MlpPolicy", env, behavior_policy=actor, seed=0)
     model.learn(30, log_interval=None)
     assert len(calls) == 30
-    # each call saw the raw observation acted on, normalized by the actor's own statistics
-    actor_norm = actor.get_vec_normalize_env()
-    assert actor_norm is not None
+    # each call saw the raw observation acted on (a stream-x actor normalizes inside its policy)
+    assert actor.get_vec_normalize_env() is None
     acted_on = [obs for obs, ended in env.observations if not ended]
     for call, raw in zip(calls, acted_on):
-        np.testing.assert_allclose(call, actor_norm.normalize_obs(raw[None]), rtol=1e-6)
+        np.testing.assert_array_equal(call, raw[None].astype(np.float32))
     # random behaviour (Discrete(2)): both actions, reproducible from the seed
     actions = []
     for _ in range(2):
@@ -236,12 +234,14 @@ def test_update_matches_algorithm_10(backend: str) -> None:
 def test_predictions_are_in_cumulant_units() -> None:
     model = StreamTD("MlpPolicy", CycleEnv(c=(10.0, 0.0, 30.0, 5.0)), seed=0)
     model.learn(500, log_interval=None)
-    norm = model.normalization_env
-    assert norm is not None
-    obs = norm.normalize_obs(np.eye(4, dtype=np.float32))
+    scaler = model.reward_scaler
+    assert scaler is not None
+    obs = np.eye(4, dtype=np.float32)  # the env's own observations: the policy normalizes them
+    stats = model.policy.obs_normalizer.statistics
     with torch.no_grad():
-        raw = model.policy.predict_values(torch.as_tensor(obs)).numpy()
-    sigma = np.sqrt(norm.ret_rms.var + norm.epsilon)
+        normalized = torch.as_tensor((obs - stats.mean) / np.sqrt(stats.var + 1e-8), dtype=torch.float32)
+        raw = model.policy.q_net(normalized)[:, 0].numpy()
+    sigma = np.sqrt(scaler.ret_rms.var + scaler.epsilon)
     assert sigma > 5.0
     np.testing.assert_allclose(model.predict_value(obs), raw * sigma, rtol=1e-6)
     assert np.shape(model.predict_value(obs[0])) == ()

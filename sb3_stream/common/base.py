@@ -32,11 +32,18 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import safe_mean
-from stable_baselines3.common.vec_env import VecEnv, VecNormalize, unwrap_vec_normalize
+from stable_baselines3.common.vec_env import VecEnv, unwrap_vec_normalize
 from stable_baselines3.common.vec_env.patch_gym import _patch_env
 
-from sb3_stream.common.normalize import StreamNormalize, check_finite
-from sb3_stream.common.optim import StreamOptimizer
+from sb3_stream.common.normalize import (
+    RewardScaler,
+    VecScaleReward,
+    VecTimeFeature,
+    check_finite,
+    find_time_feature,
+    time_limit_of,
+)
+from sb3_stream.common.optim import StreamOptimizer, get_stream_optimizer_class
 from sb3_stream.common.utils import DivergenceError, check_finite_parameters, configure_single_sample_torch
 from sb3_stream.common.vec_env import StreamVecEnv
 
@@ -116,11 +123,15 @@ class StreamAlgorithm(BaseAlgorithm):
     :param layer_norm: LayerNorm (no affine, per sample) before every hidden LeakyReLU
     :param sparse_init: SparseInit (sparsity ``policy_kwargs["sparsity"]``, 0.9 by default) instead of
         dense LeCun-uniform initialization
-    :param normalize_observations: Welford observation normalization (wraps the env in
-        :class:`~sb3_stream.common.normalize.StreamNormalize` unless it already has a ``VecNormalize``)
-    :param scale_rewards: scale rewards by the running std of the discounted return trace
-    :param time_feature: append the time feature: ``True``, ``False`` or ``"auto"`` (when the env has a
-        time limit)
+    :param normalize_observations: Welford observation normalization, the first stage of the policy
+        (:class:`~sb3_stream.common.normalize.ObservationNormalizer`: its statistics are saved with the
+        model and used by every way of acting, so ``predict`` takes the environment's own observations)
+    :param scale_rewards: scale rewards by the running std of the discounted return trace (a
+        :class:`~sb3_stream.common.normalize.VecScaleReward` on the training env; the
+        :class:`~sb3_stream.common.normalize.RewardScaler` is saved with the model)
+    :param time_feature: append the time feature ``t/T − ½`` to the observation (a
+        :class:`~sb3_stream.common.normalize.VecTimeFeature` on the env): ``True``, ``False`` or ``"auto"``
+        (when the env has a time limit, from its spec or a ``TimeLimit`` wrapper, and 1-D observations)
     :param backend: ``"auto"`` (fused kernel when the network is supported, autograd otherwise),
         ``"fused"`` (raise if unsupported) or ``"autograd"``
     :param num_threads: torch threads during ``learn`` (1: single samples gain nothing from more)
@@ -194,8 +205,14 @@ class StreamAlgorithm(BaseAlgorithm):
         self.time_feature = time_feature
         self.backend = backend
         self.num_threads = num_threads
-        #: statistics of the normalization wrapper, filled on save so that load can restore them
-        self.normalization_state: dict[str, Any] | None = None
+        #: the reward scaling statistics and return trace (saved with the model)
+        self.reward_scaler: RewardScaler | None = None
+        #: whether the observations carry the time feature (resolved when the env is first wrapped)
+        self.uses_time_feature: bool | None = None
+        #: the time limit T of the time feature
+        self.time_limit: int | None = None
+        #: ``_last_obs`` as the networks see it (normalized when it arrived)
+        self._last_input: np.ndarray | None = None
         #: random generator of exploration (its state is saved with the model)
         self.rng = np.random.default_rng(seed)
         self.learner: Any = None
@@ -234,60 +251,72 @@ class StreamAlgorithm(BaseAlgorithm):
             )
 
     def _wrap_stream_env(self) -> None:
-        """Wrap ``self.env`` in :class:`StreamNormalize` (unless it already has a ``VecNormalize``)."""
+        """
+        Add the time feature (``VecTimeFeature``) and reward scaling (``VecScaleReward``) to ``self.env``.
+        Observation normalization is not a wrapper: it is the first stage of the policy.
+        """
         assert self.env is not None
-        existing = unwrap_vec_normalize(self.env)
-        if existing is not None:
-            if not isinstance(existing, StreamNormalize):
-                warnings.warn(
-                    f"The environment already has a {type(existing).__name__}; it is used instead of the paper's "
-                    "Welford normalization (StreamNormalize).",
-                    stacklevel=3,
-                )
-        elif self.normalize_observations or self.scale_rewards or self.time_feature is not False:
-            wrapped = StreamNormalize(
-                self.env,
-                norm_obs=self.normalize_observations,
-                norm_reward=self.scale_rewards,
-                gamma=self.gamma,
-                time_feature=self.time_feature,
+        env = self.env
+        existing = unwrap_vec_normalize(env)
+        if existing is not None and self.normalize_observations:
+            warnings.warn(
+                f"The environment already has a {type(existing).__name__}: the model normalizes its (normalized) "
+                "observations again with its own statistics (normalize_observations=True). The policy owns the "
+                "observation statistics; remove the wrapper, or pass normalize_observations=False.",
+                stacklevel=3,
             )
-            if self.normalization_state is not None:
-                wrapped.set_statistics(self.normalization_state)
-            if self.normalize_observations or self.scale_rewards or wrapped.time_feature:
-                self.env = wrapped
-        self._vec_normalize_env = unwrap_vec_normalize(self.env)
-        self.observation_space = self.env.observation_space
+        env = self._add_time_feature(env)
+        if self.scale_rewards:
+            if self.reward_scaler is None:
+                self.reward_scaler = RewardScaler(self.gamma)
+            env = VecScaleReward(env, self.reward_scaler)
+        self.env = env
+        self._vec_normalize_env = existing
+        self.observation_space = env.observation_space
+
+    def _add_time_feature(self, env: VecEnv) -> VecEnv:
+        """Resolve ``time_feature`` for ``env`` (once per model; later envs must match) and apply it."""
+        wanted = self.time_feature if self.uses_time_feature is None else self.uses_time_feature
+        present = find_time_feature(env)
+        if present is not None:
+            if wanted is False:
+                raise ValueError(
+                    "The environment already appends the time feature (a TimeFeature / VecTimeFeature wrapper) but "
+                    "time_feature=False: remove the wrapper or pass time_feature=True or 'auto'"
+                )
+            self.uses_time_feature, self.time_limit = True, present
+            return env
+        limit = self.time_limit if self.time_limit is not None else time_limit_of(env)
+        one_d = isinstance(env.observation_space, spaces.Box) and len(env.observation_space.shape) == 1
+        if wanted is True and (limit is None or not one_d):
+            raise ValueError(
+                "time_feature=True needs a time limit (spec.max_episode_steps or a TimeLimit wrapper) and 1-D "
+                f"observations; the environment has time limit {limit} and observation space {env.observation_space}. "
+                "Use time_feature='auto' or False, or wrap the env with TimeLimit."
+            )
+        self.uses_time_feature = bool(limit is not None and one_d and wanted in (True, "auto"))
+        if not self.uses_time_feature:
+            return env
+        self.time_limit = limit
+        return VecTimeFeature(env, limit)
 
     def wrap_eval_env(self, env: GymEnv | str) -> VecEnv:
         """
-        Wrap an evaluation environment like the training one (same normalization and time feature,
-        statistics frozen, rewards unscaled), ready for ``EvalCallback`` or ``evaluate_policy``.
-        ``EvalCallback`` copies the training statistics into it before every evaluation.
+        Wrap an evaluation environment like the training one, for ``EvalCallback`` or ``evaluate_policy``:
+        Monitor, a VecEnv and the time feature when the model uses it. (A plain env works too when the model
+        has no time feature: the policy normalizes observations itself.) Rewards are not scaled.
         """
         from stable_baselines3.common.base_class import maybe_make_env
 
         venv = self._wrap_env(maybe_make_env(env, self.verbose), self.verbose)
-        train_norm = self._vec_normalize_env
-        if isinstance(train_norm, StreamNormalize):
-            wrapped = StreamNormalize(
-                venv,
-                training=False,
-                norm_obs=train_norm.norm_obs,
-                norm_reward=False,
-                gamma=train_norm.gamma,
-                epsilon=train_norm.epsilon,
-                time_feature=train_norm.time_feature,
-                max_episode_steps=train_norm.max_episode_steps,
-            )
-            wrapped.obs_rms = train_norm.obs_rms.copy()
-            return wrapped
+        if self.uses_time_feature and find_time_feature(venv) is None:
+            venv = VecTimeFeature(venv, self.time_limit)
         return venv
 
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
         """
-        Set the environment, wrapped like at construction (normalization with the model's saved
-        statistics, time feature); an env that already has a ``VecNormalize`` is used as is.
+        Set the environment, wrapped like at construction (the time feature if the model uses it, reward
+        scaling with the model's statistics).
         """
         from stable_baselines3.common.base_class import maybe_make_env
 
@@ -313,6 +342,22 @@ class StreamAlgorithm(BaseAlgorithm):
         self.learner = None
         self.learner_backend = None
         self._step_stats = StepStatistics()
+
+    def _stream_policy_kwargs(self, **kappas: float) -> dict[str, Any]:
+        """
+        The policy's keyword arguments: the ablation switches, the observation normalization, the time
+        feature, the κ values, the user's ``policy_kwargs`` and the stream optimizer.
+        """
+        return {
+            "layer_norm": self.layer_norm,
+            "sparse_init": self.sparse_init,
+            "normalize_observations": self.normalize_observations,
+            "time_feature": bool(self.uses_time_feature),
+            **kappas,
+            **self.policy_kwargs,
+            "optimizer_class": get_stream_optimizer_class(self.optimizer),
+            "optimizer_kwargs": {"gamma": self.gamma, "lamda": self.lamda, **self.optimizer_kwargs},
+        }
 
     @abstractmethod
     def _make_learner(self, backend: str) -> tuple[Any, str]:
@@ -422,28 +467,35 @@ class StreamAlgorithm(BaseAlgorithm):
         callback.on_rollout_start()
         env = self.env
         assert env is not None
-        check_inputs = not isinstance(self._vec_normalize_env, StreamNormalize)
+        # observations are normalized once, as they arrive (statistics updated first: the paper's order)
+        normalize = cast(Any, self.policy).obs_normalizer.update_normalize
+        if env_was_reset or self._last_input is None:
+            self._last_input = normalize(self._last_obs)
         # learn(callback=None) without a progress bar: nothing observes the per-step callback calls
         idle_callback = isinstance(callback, ConvertCallback) and callback.callback is None
         self._steps_unobserved = idle_callback
         try:
             while self.num_timesteps < total_timesteps:
-                obs = self._last_obs
+                obs = self._last_input
                 # ``actions`` is what callbacks see (as in SB3): the batch sent to the environment
                 learner_action, actions = self._stream_step(obs)  # type: ignore[arg-type]
                 new_obs, rewards, dones, infos = env.step(actions)
-                if check_inputs:
-                    check_finite(np.asarray(new_obs), rewards)
                 self.num_timesteps += 1
+                reward = float(rewards[0])
+                if not math.isfinite(reward):
+                    check_finite(np.zeros(1), rewards)
                 done = bool(dones[0])
                 if done:
                     info = infos[0]
-                    next_obs = info["terminal_observation"][None]
+                    next_obs = normalize(info["terminal_observation"][None], "environment (terminal observation)")
                     terminated = not info.get("TimeLimit.truncated", False)
+                    new_input = normalize(new_obs)
                 else:
-                    next_obs, terminated = new_obs, False
-                self._stream_update(obs, learner_action, float(rewards[0]), next_obs, terminated, done, new_obs)  # type: ignore[arg-type]
+                    next_obs = new_input = normalize(new_obs)
+                    terminated = False
+                self._stream_update(obs, learner_action, reward, next_obs, terminated, done, new_input)  # type: ignore[arg-type]
                 self._last_obs = new_obs  # type: ignore[assignment]
+                self._last_input = new_input
                 self._last_episode_starts = dones
                 self._current_progress_remaining = 1.0 - float(self.num_timesteps) / float(total_timesteps)
                 if not self._constant_lr:
@@ -498,12 +550,10 @@ class StreamAlgorithm(BaseAlgorithm):
         include: Iterable[str] | None = None,
     ) -> None:
         """
-        Save the model (weights, traces, optimizer state, counters, exploration RNG and the
-        normalization statistics) to a zip file. Refuses to save diverged (non-finite) weights.
+        Save the model (weights and observation statistics, traces, optimizer state, counters, exploration
+        RNG, reward scaling statistics) to a zip file. Refuses to save diverged (non-finite) weights.
         """
         check_finite_parameters(self.policy)
-        if isinstance(self._vec_normalize_env, StreamNormalize):
-            self.normalization_state = self._vec_normalize_env.get_statistics()
         super().save(path, exclude=exclude, include=include)
 
     @classmethod
@@ -518,8 +568,8 @@ class StreamAlgorithm(BaseAlgorithm):
         **kwargs: Any,
     ) -> SelfStreamAlgorithm:
         """
-        Load a model saved with :meth:`save`. A raw environment passed as ``env`` is wrapped with the
-        saved normalization statistics (so training and evaluation continue exactly).
+        Load a model saved with :meth:`save`. The policy carries its observation statistics, so ``predict``
+        works without an env; an ``env`` is wrapped like at construction (so training continues exactly).
         """
         if custom_objects is not None and custom_objects.get("learning_rate") == 0.0:
             # rl-zoo's enjoy passes a zero step size to disable training; stream optimizers require α > 0
@@ -531,11 +581,6 @@ class StreamAlgorithm(BaseAlgorithm):
         if env is not None:
             model.set_env(env, force_reset=force_reset)
         return model
-
-    @property
-    def normalization_env(self) -> VecNormalize | None:
-        """The normalization wrapper of the training env (``StreamNormalize`` by default)."""
-        return self._vec_normalize_env
 
 
 def sign(x: float) -> float:

@@ -1,23 +1,35 @@
 """
-Welford observation normalization, reward scaling and the time-remaining feature of the stream-x
-paper (Algorithms 4–6, appendix F), as a VecEnv wrapper that SB3 recognises as a ``VecNormalize``.
+The stream-x paper's data scaling (Algorithms 4–6, appendix F), in one place:
+
+- :class:`WelfordMeanVar`, the one implementation of the running sample mean and variance;
+- :class:`ObservationNormalizer`, observation normalization as the first, non-trainable stage of the
+  stream policies (its statistics are buffers of the policy, so save / load, ``get_parameters``,
+  ``predict`` and an exported file all carry them); the learn loop updates them in place;
+- :class:`TimeFeature` (Gymnasium) / :class:`VecTimeFeature` (VecEnv), the time feature ``t/T − ½``;
+- :class:`RewardScaler` / :class:`VecScaleReward`, reward scaling by the running standard deviation of
+  the discounted return trace;
+- :class:`StreamNormalize`, all three as one ``VecNormalize`` subclass for any SB3 algorithm (the
+  size-one baselines, user code).
 
 Differences to SB3's ``VecNormalize`` (see the README): unbiased Welford statistics with the paper's
 initial values (variance 1 until two samples are seen), no clipping, the terminal observation updates
 the statistics like any other observation, the reward trace ``u ← γ(1−T)u + r`` uses the done flag of
-the *current* step, and an optional time feature is appended after normalization.
+the *current* step, and the time feature is appended after normalization (it is never normalized).
 """
 
 from __future__ import annotations
 
 import inspect
 import math
-from typing import Any
+from typing import Any, SupportsFloat
 
+import gymnasium as gym
 import numpy as np
+import torch
 from gymnasium import spaces
-from stable_baselines3.common.vec_env import VecEnv, VecNormalize
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecNormalize
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
+from torch import nn
 
 
 class NonFiniteInputError(ValueError):
@@ -38,59 +50,6 @@ def check_finite(obs: np.ndarray, rewards: np.ndarray | None = None, where: str 
         )
 
 
-class WelfordMeanVar:
-    """
-    Running sample mean and unbiased variance (Welford 1962; the paper's ``SampleMeanVar``, Alg. 4).
-
-    ``n ← n+1; μ′ = μ + (x−μ)/n; p ← p + (x−μ)(x−μ′); σ² = p/(n−1)`` if ``n ≥ 2`` else ``1``.
-    Attribute names follow SB3's ``RunningMeanStd`` (``mean``, ``var``, ``count``) so that SB3 and
-    rl-zoo code reading them keeps working.
-
-    :param shape: shape of one sample
-    """
-
-    def __init__(self, shape: tuple[int, ...] = ()) -> None:
-        self.mean = np.zeros(shape, dtype=np.float64)
-        self.p = np.zeros(shape, dtype=np.float64)
-        self.count = 0
-
-    @property
-    def var(self) -> np.ndarray:
-        """Unbiased sample variance ``p / (n − 1)``, or ones while fewer than two samples were seen."""
-        if self.count < 2:
-            return np.ones_like(self.p)
-        return self.p / (self.count - 1)
-
-    def update_one(self, x: np.ndarray | float) -> None:
-        """Add one sample of shape ``shape``."""
-        if self.mean.ndim == 0:  # scalar statistics (the reward trace): plain float arithmetic
-            self.count += 1
-            m = float(self.mean)
-            diff = float(x) - m
-            m += diff / self.count
-            self.p = np.array(float(self.p) + diff * (float(x) - m))
-            self.mean = np.array(m)
-            return
-        self.count += 1
-        sample = np.asarray(x, dtype=np.float64)
-        delta = sample - self.mean
-        self.mean = self.mean + delta / self.count
-        self.p = self.p + delta * (sample - self.mean)
-
-    def update(self, batch: np.ndarray) -> None:
-        """Add every row of ``batch`` (shape ``(n, *shape)``) in order."""
-        for x in np.asarray(batch, dtype=np.float64):
-            self.update_one(x)
-
-    def copy(self) -> WelfordMeanVar:
-        new = WelfordMeanVar(self.mean.shape)
-        new.mean, new.p, new.count = self.mean.copy(), self.p.copy(), self.count
-        return new
-
-    def __repr__(self) -> str:
-        return f"WelfordMeanVar(count={self.count}, mean={self.mean!r}, var={self.var!r})"
-
-
 def _welford_normalize_py(
     x: np.ndarray,
     mean: np.ndarray,
@@ -102,8 +61,9 @@ def _welford_normalize_py(
     out: np.ndarray,
 ) -> int:
     """
-    One observation through Algorithm 6, in place: update ``mean``/``p`` with ``x`` (if ``training``), write
-    ``(x − μ)/√(σ² + ε)`` (or ``x``) into ``out[:x.size]``. Returns the new count, or −1 if ``x`` is not finite.
+    One flat observation through Algorithm 6, in place: update ``mean``/``p`` with ``x`` (if ``training``),
+    write ``(x − μ)/√(σ² + ε)`` (or ``x``) into ``out[:x.size]``. Returns the new count, or −1 (nothing
+    changed) if ``x`` is not finite.
     """
     if x.dtype.kind == "f" and not np.isfinite(x).all():
         return -1
@@ -163,21 +123,420 @@ def welford_kernel() -> Any:
     return _WELFORD_KERNEL
 
 
-def _time_limit(venv: VecEnv) -> int | None:
-    """``max_episode_steps`` of the (first) wrapped environment's spec, if it has one."""
+class WelfordMeanVar:
+    """
+    Running sample mean and unbiased variance (Welford 1962; the paper's ``SampleMeanVar``, Alg. 4).
+
+    ``n ← n+1; μ′ = μ + (x−μ)/n; p ← p + (x−μ)(x−μ′); σ² = p/(n−1)`` if ``n ≥ 2`` else ``1``.
+    Attribute names follow SB3's ``RunningMeanStd`` (``mean``, ``var``, ``count``) so that SB3 and
+    rl-zoo code reading them keeps working. Updates are in place, so the statistics may live in
+    storage owned by someone else (the policy buffers of :class:`ObservationNormalizer`).
+
+    :param shape: shape of one sample
+    :param mean: float64 storage of the mean (default: new zeros)
+    :param p: float64 storage of the sum of squared differences ``p`` (default: new zeros)
+    :param count: int64 storage of the count, shape ``(1,)`` (default: new zero)
+    """
+
+    def __init__(
+        self,
+        shape: tuple[int, ...] = (),
+        mean: np.ndarray | None = None,
+        p: np.ndarray | None = None,
+        count: np.ndarray | None = None,
+    ) -> None:
+        self.mean = np.zeros(shape, dtype=np.float64) if mean is None else mean
+        self.p = np.zeros(shape, dtype=np.float64) if p is None else p
+        self._count = np.zeros(1, dtype=np.int64) if count is None else count
+
+    @property
+    def count(self) -> int:
+        """Number of samples seen."""
+        return int(self._count[0])
+
+    @count.setter
+    def count(self, value: int) -> None:
+        self._count[0] = value
+
+    @property
+    def var(self) -> np.ndarray:
+        """Unbiased sample variance ``p / (n − 1)``, or ones while fewer than two samples were seen."""
+        count = self.count
+        if count < 2:
+            return np.ones_like(self.p)
+        return self.p / (count - 1)
+
+    def update_one(self, x: np.ndarray | float) -> None:
+        """Add one sample of shape ``shape``."""
+        count = self.count + 1
+        self._count[0] = count
+        if self.mean.ndim == 0:  # scalar statistics (the reward trace): plain float arithmetic
+            m = float(self.mean)
+            diff = float(x) - m  # type: ignore[arg-type]
+            m += diff / count
+            self.p[()] = float(self.p) + diff * (float(x) - m)  # type: ignore[arg-type]
+            self.mean[()] = m
+            return
+        sample = np.asarray(x, dtype=np.float64)
+        delta = sample - self.mean
+        self.mean += delta / count
+        self.p += delta * (sample - self.mean)
+
+    def update(self, batch: np.ndarray) -> None:
+        """Add every row of ``batch`` (shape ``(n, *shape)``) in order."""
+        for x in np.asarray(batch, dtype=np.float64):
+            self.update_one(x)
+
+    def normalize_one(self, x: np.ndarray, out: np.ndarray, update: bool, normalize: bool, epsilon: float) -> bool:
+        """
+        Algorithm 6 for one sample, in place: add ``x`` to the statistics first (if ``update``), then write
+        ``(x − μ)/√(σ² + ε)`` (or ``x`` itself when not ``normalize``) into the flat float32 ``out``.
+
+        :param x: one sample (any shape with ``mean.size`` entries, any real dtype)
+        :param out: contiguous 1-D float32 array of ``mean.size`` entries
+        :param update: add ``x`` to the statistics
+        :param normalize: write the normalized sample (else ``x`` unchanged)
+        :param epsilon: ε added to the variance
+        :return: ``False`` (statistics untouched) when ``x`` holds NaN / Inf
+        """
+        flat = x.reshape(-1)
+        count = welford_kernel()(
+            flat, self.mean.reshape(-1), self.p.reshape(-1), self.count, update, normalize, epsilon, out
+        )
+        if count < 0:
+            return False
+        self._count[0] = count
+        return True
+
+    def copy(self) -> WelfordMeanVar:
+        """An independent copy."""
+        return WelfordMeanVar(self.mean.shape, self.mean.copy(), self.p.copy(), self._count.copy())
+
+    def __repr__(self) -> str:
+        return f"WelfordMeanVar(count={self.count}, mean={self.mean!r}, var={self.var!r})"
+
+
+class ObservationNormalizer(nn.Module):
+    """
+    Welford observation normalization (Alg. 6) as the first, non-trainable stage of a stream policy:
+    ``(x − μ)/√(σ² + ε)`` with the running statistics of every observation seen in training. The
+    statistics are buffers (``mean``, ``p`` in float64, ``count``), so they are part of the policy's
+    ``state_dict``: ``model.save`` / ``load``, ``policy.save`` / ``load`` and ``get_parameters`` /
+    ``set_parameters`` carry them, and every way of acting (``predict``, ``forward``, an exported file)
+    takes the environment's own observations.
+
+    :meth:`forward` normalizes with the current statistics (no update, float64 arithmetic, float32
+    result). The learn loop calls :meth:`update_normalize` once per observation as it arrives: the
+    statistics are updated first, then the observation is normalized with them (the paper's order);
+    both use the same numbers, so the training path and :meth:`forward` agree exactly.
+
+    :param observation_space: the policy's observation space (including the time feature, if any)
+    :param enabled: normalize (``False``: the identity, cast to float32; the ablation)
+    :param time_feature: the last entry of a 1-D observation is the time feature ``t/T − ½``: it is
+        passed through unnormalized and has no statistics
+    :param epsilon: ε added to the variance
+    """
+
+    mean: torch.Tensor
+    p: torch.Tensor
+    count: torch.Tensor
+
+    def __init__(
+        self, observation_space: spaces.Space, enabled: bool = True, time_feature: bool = False, epsilon: float = 1e-8
+    ) -> None:
+        super().__init__()
+        if not isinstance(observation_space, spaces.Box):
+            raise ValueError(f"Observation normalization needs a Box observation space, not {observation_space}")
+        shape = tuple(observation_space.shape)
+        if time_feature and (len(shape) != 1 or shape[0] < 2):
+            raise ValueError(
+                f"A time feature is the last entry of a 1-D observation; the observation space has shape {shape}"
+            )
+        self.shape = shape
+        self.stats_shape = (shape[0] - 1,) if time_feature else shape
+        self.n_stats = int(np.prod(self.stats_shape))
+        self.enabled = bool(enabled)
+        self.time_feature = bool(time_feature)
+        self.epsilon = float(epsilon)
+        self.register_buffer("mean", torch.zeros(self.stats_shape, dtype=torch.float64))
+        self.register_buffer("p", torch.zeros(self.stats_shape, dtype=torch.float64))
+        self.register_buffer("count", torch.zeros(1, dtype=torch.int64))
+        self._views: tuple[tuple[int, ...], WelfordMeanVar] | None = None
+
+    def extra_repr(self) -> str:
+        return f"shape={self.shape}, enabled={self.enabled}, time_feature={self.time_feature}, epsilon={self.epsilon}"
+
+    @property
+    def statistics(self) -> WelfordMeanVar:
+        """The statistics as a :class:`WelfordMeanVar` sharing the buffers' memory (CPU only)."""
+        key = (self.mean.data_ptr(), self.p.data_ptr(), self.count.data_ptr())
+        if self._views is None or self._views[0] != key:
+            if self.mean.device.type != "cpu":
+                raise ValueError(
+                    "Stream learning updates the observation statistics on the CPU; the policy is on "
+                    f"{self.mean.device}"
+                )
+            stats = WelfordMeanVar(self.stats_shape, self.mean.numpy(), self.p.numpy(), self.count.numpy())
+            self._views = (key, stats)
+        return self._views[1]
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """
+        :param obs: a batch of the environment's own observations, shape ``(batch, *shape)``, any real dtype
+        :return: the normalized batch, float32
+        """
+        if not self.enabled:
+            return obs.float()
+        x = obs[:, : self.n_stats] if self.time_feature else obs
+        count = self.count
+        var = torch.where(count >= 2, self.p / (count - 1).clamp(min=1), torch.ones_like(self.p))
+        normalized = ((x.double() - self.mean) / torch.sqrt(var + self.epsilon)).float()
+        if self.time_feature:
+            return torch.cat([normalized, obs[:, self.n_stats :].float()], dim=1)
+        return normalized
+
+    def update_normalize(self, obs: np.ndarray, where: str = "environment") -> np.ndarray:
+        """
+        The training path: add one observation to the statistics (when enabled), then normalize it.
+
+        :param obs: one observation as a batch of one, shape ``(1, *shape)``
+        :param where: what produced it (for the error message)
+        :return: a new float32 array of shape ``(1, *shape)``
+        :raises NonFiniteInputError: ``obs`` holds NaN / Inf (the statistics are untouched)
+        """
+        out = np.empty(obs.shape, dtype=np.float32)
+        x, flat_out = obs[0], out.reshape(-1)
+        if self.time_feature:
+            flat_out[self.n_stats :] = x[self.n_stats :]
+            x = x[: self.n_stats]
+        if not self.statistics.normalize_one(x, flat_out, self.enabled, self.enabled, self.epsilon):
+            check_finite(np.asarray(obs), where=where)
+        return out
+
+
+def time_limit_of(venv: VecEnv) -> int | None:
+    """
+    The time limit of the (first) wrapped environment: its spec's ``max_episode_steps``, else the limit of
+    a ``gymnasium.wrappers.TimeLimit`` the user applied (found in the wrappers of a ``DummyVecEnv``).
+    """
     try:
         spec = venv.get_attr("spec", indices=[0])[0]
     except Exception:
-        return None
+        spec = None
     limit = getattr(spec, "max_episode_steps", None)
-    return int(limit) if limit else None
+    if limit:
+        return int(limit)
+    env: Any = getattr(venv.unwrapped, "envs", [None])[0]
+    while isinstance(env, gym.Wrapper):
+        if isinstance(env, gym.wrappers.TimeLimit):
+            return int(env._max_episode_steps)
+        env = env.env
+    return None
+
+
+def find_time_feature(venv: VecEnv) -> int | None:
+    """
+    The time limit of the time feature that ``venv`` already appends (a :class:`VecTimeFeature`, or a
+    :class:`TimeFeature` inside a ``DummyVecEnv``), or ``None`` when it appends none.
+    """
+    env: Any = venv
+    while isinstance(env, VecEnvWrapper):
+        if isinstance(env, VecTimeFeature):
+            return env.max_episode_steps
+        env = env.venv
+    env = getattr(env, "envs", [None])[0]
+    while isinstance(env, gym.Wrapper):
+        if isinstance(env, TimeFeature):
+            return env.max_episode_steps
+        env = env.env
+    return None
+
+
+def time_feature_space(space: spaces.Space) -> spaces.Box:
+    """``space`` with the time feature's entry ``[−½, ½]`` appended (1-D Box spaces only)."""
+    if not isinstance(space, spaces.Box) or len(space.shape) != 1:
+        raise ValueError(f"The time feature needs a 1-D Box observation space, got {space}")
+    dtype = np.result_type(space.dtype, np.float32)
+    low = np.append(space.low.astype(dtype), dtype.type(-0.5))
+    high = np.append(space.high.astype(dtype), dtype.type(0.5))
+    return spaces.Box(low=low, high=high, dtype=dtype)  # type: ignore[arg-type]
+
+
+def _with_time_feature(obs: np.ndarray, elapsed: int, limit: int, dtype: np.dtype) -> np.ndarray:
+    """``[obs, elapsed/limit − ½]`` (the paper's time feature; ½ at the time limit)."""
+    out = np.empty(obs.shape[-1] + 1, dtype=dtype)
+    out[:-1] = obs
+    out[-1] = elapsed / limit - 0.5
+    return out
+
+
+class TimeFeature(gym.Wrapper):
+    """
+    Append the time feature ``t/T − ½ ∈ [−½, ½]`` to a 1-D observation (paper, appendix F; ``t`` steps
+    since the reset, ``½`` at the time limit ``T``). Use it around a plain ``gymnasium.make(...)`` env to
+    evaluate or deploy a model trained with the time feature.
+
+    :param env: the environment (1-D Box observations)
+    :param max_episode_steps: the time limit ``T`` (default: the env spec's, or its ``TimeLimit``'s)
+    """
+
+    def __init__(self, env: gym.Env, max_episode_steps: int | None = None) -> None:
+        super().__init__(env)
+        limit = max_episode_steps
+        if limit is None:
+            limit = getattr(env.spec, "max_episode_steps", None)
+            wrapped: Any = env
+            while not limit and isinstance(wrapped, gym.Wrapper):
+                if isinstance(wrapped, gym.wrappers.TimeLimit):
+                    limit = wrapped._max_episode_steps
+                wrapped = wrapped.env
+        if not limit:
+            raise ValueError("TimeFeature needs a time limit: pass max_episode_steps or wrap with TimeLimit first")
+        self.max_episode_steps = int(limit)
+        self.observation_space = time_feature_space(env.observation_space)
+        self._dtype = self.observation_space.dtype
+        self._elapsed = 0
+
+    def reset(self, **kwargs: Any) -> tuple[np.ndarray, dict[str, Any]]:
+        obs, info = self.env.reset(**kwargs)
+        self._elapsed = 0
+        return _with_time_feature(obs, 0, self.max_episode_steps, self._dtype), info  # type: ignore[arg-type]
+
+    def step(self, action: Any) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self._elapsed += 1
+        return (
+            _with_time_feature(obs, self._elapsed, self.max_episode_steps, self._dtype),
+            reward,
+            terminated,
+            truncated,
+            info,
+        )  # type: ignore[arg-type]
+
+
+class VecTimeFeature(VecEnvWrapper):
+    """
+    The time feature of :class:`TimeFeature` for a VecEnv (the terminal observation gets it too).
+
+    :param venv: the vectorized environment (1-D Box observations)
+    :param max_episode_steps: the time limit ``T`` (default: :func:`time_limit_of`)
+    """
+
+    def __init__(self, venv: VecEnv, max_episode_steps: int | None = None) -> None:
+        limit = max_episode_steps if max_episode_steps is not None else time_limit_of(venv)
+        if not limit:
+            raise ValueError(
+                "The time feature needs a time limit: the environment has no spec.max_episode_steps and no "
+                "TimeLimit wrapper; pass max_episode_steps or turn the time feature off"
+            )
+        super().__init__(venv, observation_space=time_feature_space(venv.observation_space))
+        self.max_episode_steps = int(limit)
+        self._dtype = self.observation_space.dtype
+        self._elapsed = np.zeros(self.num_envs, dtype=np.int64)
+
+    def reset(self) -> np.ndarray:  # type: ignore[override]
+        obs = self.venv.reset()
+        self._elapsed[:] = 0
+        return self._append(obs)  # type: ignore[arg-type]
+
+    def _append(self, obs: np.ndarray) -> np.ndarray:
+        out = np.empty((obs.shape[0], obs.shape[1] + 1), dtype=self._dtype)
+        out[:, :-1] = obs
+        out[:, -1] = self._elapsed / self.max_episode_steps - 0.5
+        return out
+
+    def step_wait(self) -> VecEnvStepReturn:
+        obs, rewards, dones, infos = self.venv.step_wait()
+        self._elapsed += 1
+        for i in np.flatnonzero(dones):
+            terminal = infos[i].get("terminal_observation")
+            if terminal is not None:
+                infos[i]["terminal_observation"] = _with_time_feature(
+                    terminal, int(self._elapsed[i]), self.max_episode_steps, self._dtype
+                )
+            self._elapsed[i] = 0
+        return self._append(obs), rewards, dones, infos  # type: ignore[arg-type]
+
+
+class RewardScaler:
+    """
+    Reward scaling of the paper (Alg. 5): the return trace ``u ← γ(1−T)u + r`` (``T`` the done flag of this
+    step) updates a :class:`WelfordMeanVar`, and the reward is divided by ``√(σ²_u + ε)`` (no mean
+    subtraction, no clipping).
+
+    :param gamma: discount factor of the trace ``u``
+    :param epsilon: ε added to the variance
+    :param num_envs: number of parallel traces
+    """
+
+    def __init__(self, gamma: float = 0.99, epsilon: float = 1e-8, num_envs: int = 1) -> None:
+        if not (0.0 <= gamma <= 1.0):
+            raise ValueError(f"Invalid gamma={gamma!r}: expected a number in [0, 1]")
+        self.gamma = float(gamma)
+        self.epsilon = float(epsilon)
+        self.ret_rms = WelfordMeanVar(())
+        self.returns = np.zeros(num_envs)
+
+    @property
+    def std(self) -> float:
+        """``√(σ²_u + ε)``: scaled rewards times this are rewards."""
+        return math.sqrt(float(self.ret_rms.var) + self.epsilon)
+
+    def reset(self, num_envs: int | None = None) -> None:
+        """Zero the return traces (environment reset)."""
+        self.returns = np.zeros(len(self.returns) if num_envs is None else num_envs)
+
+    def scale(self, rewards: np.ndarray, dones: np.ndarray, training: bool) -> np.ndarray:
+        """Advance the traces with this step's rewards (and update the statistics if ``training``); scale."""
+        if not all(math.isfinite(r) for r in rewards.tolist()):
+            check_finite(np.zeros(1), rewards)
+        ret_rms, returns = self.ret_rms, self.returns
+        for i in range(len(rewards)):
+            u = 0.0 if dones[i] else self.gamma * float(returns[i])
+            u += float(rewards[i])
+            returns[i] = u
+            if training:
+                ret_rms.update_one(u)
+        return np.asarray(rewards / self.std, dtype=np.float32)
+
+
+class VecScaleReward(VecEnvWrapper):
+    """
+    Apply a :class:`RewardScaler` to a VecEnv's rewards. The stream algorithms own the scaler (it is saved
+    with the model) and put this wrapper on their training environment.
+
+    :param venv: the vectorized environment
+    :param scaler: the reward scaler (default: a new one with ``gamma``)
+    :param gamma: discount factor of a new scaler's return trace
+    :param training: update the statistics
+    """
+
+    def __init__(
+        self, venv: VecEnv, scaler: RewardScaler | None = None, gamma: float = 0.99, training: bool = True
+    ) -> None:
+        super().__init__(venv)
+        self.scaler = RewardScaler(gamma, num_envs=venv.num_envs) if scaler is None else scaler
+        self.training = training
+
+    def reset(self) -> np.ndarray:  # type: ignore[override]
+        self.scaler.reset(self.num_envs)
+        return self.venv.reset()  # type: ignore[return-value]
+
+    def step_wait(self) -> VecEnvStepReturn:
+        obs, rewards, dones, infos = self.venv.step_wait()
+        return obs, self.scaler.scale(rewards, dones, self.training), dones, infos
+
+    def unnormalize_reward(self, reward: np.ndarray) -> np.ndarray:
+        """Scaled rewards (or predictions of scaled returns) back in reward units."""
+        return reward * self.scaler.std
 
 
 class StreamNormalize(VecNormalize):
     """
-    The stream-x paper's data scaling as a ``VecNormalize``: Welford observation normalization,
-    reward scaling by the running standard deviation of the discounted return trace, and the
-    time-remaining feature.
+    The stream-x paper's data scaling for any SB3 algorithm, as a ``VecNormalize``: Welford observation
+    normalization, reward scaling by the running standard deviation of the discounted return trace, and
+    the time feature. (The stream algorithms do not use it: their policies own the observation
+    statistics, see :class:`ObservationNormalizer`.)
 
     Being a ``VecNormalize`` subclass, it is found by ``get_vec_normalize_env()``, synchronised by
     ``EvalCallback`` (``sync_envs_normalization`` copies ``obs_rms`` / ``ret_rms``), saved by
@@ -185,9 +544,8 @@ class StreamNormalize(VecNormalize):
 
     Per step (single env): the observation ``x`` updates the statistics first and is returned as
     ``(x − μ)/√(σ² + ε)``; on an episode end the terminal observation (``infos[i]["terminal_observation"]``)
-    is processed like that before the first observation of the next episode. The reward trace is
-    ``u ← γ(1−T)u + r`` with ``T`` the done flag of this step, the statistics of ``u`` are updated and
-    ``r/√(σ²_u + ε)`` is returned. Nothing is clipped.
+    is processed like that before the first observation of the next episode. Rewards go through a
+    :class:`RewardScaler`. Nothing is clipped.
 
     :param venv: the vectorized environment to wrap
     :param training: update the statistics (set ``False`` for evaluation environments)
@@ -196,13 +554,12 @@ class StreamNormalize(VecNormalize):
     :param gamma: discount factor of the reward trace ``u``
     :param epsilon: ε added to the variances
     :param time_feature: append the time feature ``t/T_max − ½ ∈ [−½, ½]`` (½ at the time limit):
-        ``True``, ``False`` or ``"auto"`` (on when the environment has a time limit)
-    :param max_episode_steps: the time limit ``T_max`` for the time feature (default: the env spec's)
+        ``True``, ``False`` or ``"auto"`` (on when the environment has a time limit and 1-D observations)
+    :param max_episode_steps: the time limit ``T_max`` for the time feature (default: :func:`time_limit_of`)
     :param check_inputs: raise :class:`NonFiniteInputError` on NaN / Inf observations or rewards
     """
 
     obs_rms: WelfordMeanVar  # type: ignore[assignment]
-    ret_rms: WelfordMeanVar  # type: ignore[assignment]
     observation_space: spaces.Box
 
     def __init__(
@@ -225,8 +582,6 @@ class StreamNormalize(VecNormalize):
             )
         if time_feature not in (True, False, "auto"):
             raise ValueError(f"Invalid time_feature={time_feature!r}: expected True, False or 'auto'")
-        if not (0.0 <= gamma <= 1.0):
-            raise ValueError(f"Invalid gamma={gamma!r}: expected a number in [0, 1]")
         # VecNormalize.__init__ would build RunningMeanStd objects; set the attributes ourselves
         super(VecNormalize, self).__init__(venv)  # VecEnvWrapper.__init__
         self.norm_obs = norm_obs
@@ -239,50 +594,59 @@ class StreamNormalize(VecNormalize):
         self.clip_reward = math.inf
         self.check_inputs = check_inputs
         self.obs_rms = WelfordMeanVar(obs_space.shape)
-        self.ret_rms = WelfordMeanVar(())
-        self.returns = np.zeros(self.num_envs)
+        self.reward_scaler = RewardScaler(gamma, epsilon, self.num_envs)
         self.old_reward = np.array([])
 
-        limit = max_episode_steps if max_episode_steps is not None else _time_limit(venv)
-        if time_feature is True and limit is None:
+        limit = max_episode_steps if max_episode_steps is not None else time_limit_of(venv)
+        if time_feature is True and (limit is None or len(obs_space.shape) != 1):
             raise ValueError(
-                "time_feature=True needs a time limit: the environment has no spec.max_episode_steps; "
-                "pass max_episode_steps or use time_feature='auto' / False"
+                "time_feature=True needs a time limit and 1-D observations: the environment has "
+                f"max_episode_steps={limit} and observation shape {obs_space.shape}; pass max_episode_steps or use "
+                "time_feature='auto' / False"
             )
-        self.time_feature = bool(limit is not None and time_feature in (True, "auto"))
+        self.time_feature = bool(limit is not None and len(obs_space.shape) == 1 and time_feature in (True, "auto"))
         self.max_episode_steps = limit if self.time_feature else None
         self._elapsed = np.zeros(self.num_envs, dtype=np.int64)
         self._inner_observation_space = obs_space
         self.observation_space = self._outer_space(obs_space)
-        self._kernel = welford_kernel()
+
+    @property
+    def ret_rms(self) -> WelfordMeanVar:  # type: ignore[override]
+        """Statistics of the return trace (SB3's name)."""
+        return self.reward_scaler.ret_rms
+
+    @ret_rms.setter
+    def ret_rms(self, value: WelfordMeanVar) -> None:
+        self.reward_scaler.ret_rms = value
+
+    @property
+    def returns(self) -> np.ndarray:
+        """The return traces ``u`` (SB3's name)."""
+        return self.reward_scaler.returns
+
+    @returns.setter
+    def returns(self, value: np.ndarray) -> None:
+        self.reward_scaler.returns = value
 
     def _outer_space(self, space: spaces.Box) -> spaces.Box:
         """The observation space seen by the agent: floats when normalized, plus the time feature."""
-        if self.time_feature and len(space.shape) != 1:
-            raise ValueError(f"The time feature needs a 1-D observation space, got shape {space.shape}")
         if self.norm_obs:
-            low = np.full(space.shape, -np.inf, dtype=np.float32)
-            high = np.full(space.shape, np.inf, dtype=np.float32)
-        else:
-            low, high = space.low.astype(np.float32), space.high.astype(np.float32)
+            space = spaces.Box(-np.inf, np.inf, space.shape, np.float32)
         if self.time_feature:
-            low, high = np.append(low, np.float32(-0.5)), np.append(high, np.float32(0.5))
-        elif not self.norm_obs:
-            return space
-        return spaces.Box(low=low, high=high, dtype=np.float32)
+            space = time_feature_space(space)
+            return spaces.Box(space.low.astype(np.float32), space.high.astype(np.float32), dtype=np.float32)
+        return space
 
     # ------------------------------------------------------------------ pickling / venv
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
         del state["venv"]
         state.pop("class_attributes", None)
-        state.pop("_kernel", None)
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
         self.venv = None  # type: ignore[assignment]
-        self._kernel = welford_kernel()
 
     def set_venv(self, venv: VecEnv) -> None:
         """Attach an (unwrapped) VecEnv after unpickling; checks its observation space."""
@@ -298,55 +662,18 @@ class StreamNormalize(VecNormalize):
         self.class_attributes = dict(inspect.getmembers(self.__class__))
         self.render_mode = venv.render_mode
         if self.returns.shape != (self.num_envs,):
-            self.returns = np.zeros(self.num_envs)
+            self.reward_scaler.reset(self.num_envs)
             self._elapsed = np.zeros(self.num_envs, dtype=np.int64)
-
-    def get_statistics(self) -> dict[str, Any]:
-        """A copy of everything needed to resume normalization exactly (statistics and traces)."""
-        return {
-            "obs_rms": self.obs_rms.copy(),
-            "ret_rms": self.ret_rms.copy(),
-            "returns": self.returns.copy(),
-            "elapsed": self._elapsed.copy(),
-        }
-
-    def set_statistics(self, stats: dict[str, Any]) -> None:
-        """Restore what :meth:`get_statistics` returned."""
-        if stats["obs_rms"].mean.shape != self.obs_rms.mean.shape:
-            raise ValueError(
-                f"Saved observation statistics have shape {stats['obs_rms'].mean.shape}, "
-                f"the environment {self.obs_rms.mean.shape}"
-            )
-        self.obs_rms = stats["obs_rms"].copy()
-        self.ret_rms = stats["ret_rms"].copy()
-        if stats["returns"].shape == self.returns.shape:
-            self.returns = stats["returns"].copy()
-            self._elapsed = stats["elapsed"].copy()
 
     # ------------------------------------------------------------------ transforms
     def _process_obs(self, x: np.ndarray, elapsed: int, out: np.ndarray, where: str = "environment") -> None:
         """Update (if training) and normalize one observation into ``out``, then add the time feature."""
-        rms = self.obs_rms
-        flat_out = out if out.ndim == 1 else out.reshape(-1)
-        mean, p = rms.mean, rms.p
-        if mean.ndim != 1:
-            mean, p = mean.reshape(-1), p.reshape(-1)
-        count = self._kernel(
-            x if x.ndim == 1 else x.reshape(-1),
-            mean,
-            p,
-            rms.count,
-            self.training and self.norm_obs,
-            self.norm_obs,
-            self.epsilon,
-            flat_out,
-        )
-        if count < 0:
+        flat_out = out.reshape(-1)
+        update = self.training and self.norm_obs
+        if not self.obs_rms.normalize_one(x, flat_out, update, self.norm_obs, self.epsilon):
             if self.check_inputs:
                 check_finite(np.asarray(x), where=where)
-            count = rms.count  # not checking: the statistics stay untouched, the output is non-finite
-            flat_out[: x.size] = np.ravel(x)
-        rms.count = count
+            flat_out[: x.size] = np.ravel(x)  # not checking: the statistics stay untouched
         if self.time_feature:
             assert self.max_episode_steps is not None
             flat_out[-1] = elapsed / self.max_episode_steps - 0.5
@@ -363,21 +690,19 @@ class StreamNormalize(VecNormalize):
     def normalize_reward(self, reward: np.ndarray) -> np.ndarray:
         """Scale rewards by the running standard deviation of the return trace (no update)."""
         if self.norm_reward:
-            reward = reward / np.sqrt(self.ret_rms.var + self.epsilon)
+            reward = reward / self.reward_scaler.std
         return np.asarray(reward, dtype=np.float32)
 
     def unnormalize_reward(self, reward: np.ndarray) -> np.ndarray:
-        """Undo :meth:`normalize_reward` (predictions of scaled returns → cumulant units)."""
+        """Undo :meth:`normalize_reward` (predictions of scaled returns → reward units)."""
         if self.norm_reward:
-            return reward * np.sqrt(self.ret_rms.var + self.epsilon)
+            return reward * self.reward_scaler.std
         return reward
 
     # ------------------------------------------------------------------ VecEnv API
     def step_wait(self) -> VecEnvStepReturn:
         obs, rewards, dones, infos = self.venv.step_wait()
         assert isinstance(obs, np.ndarray), "StreamNormalize supports array observations only"
-        if self.check_inputs and not all(math.isfinite(r) for r in rewards.tolist()):
-            check_finite(np.asarray(obs), rewards)
         self.old_obs = obs
         self.old_reward = rewards
         shape = self.observation_space.shape
@@ -394,24 +719,16 @@ class StreamNormalize(VecNormalize):
             self._elapsed[i] = elapsed
             self._process_obs(obs[i], elapsed, out[i])
         if self.norm_reward:
-            ret_rms = self.ret_rms
-            for i in range(self.num_envs):
-                # u ← γ(1−T)u + r, with T the done flag of this step
-                u = 0.0 if dones[i] else self.gamma * float(self.returns[i])
-                u += float(rewards[i])
-                self.returns[i] = u
-                if self.training:
-                    ret_rms.update_one(u)
-            var_u = float(ret_rms.p) / (ret_rms.count - 1) if ret_rms.count >= 2 else 1.0
-            scale = 1.0 / math.sqrt(var_u + self.epsilon)
-            return out, np.asarray(rewards * scale, dtype=np.float32), dones, infos
+            return out, self.reward_scaler.scale(rewards, dones, self.training), dones, infos
+        if self.check_inputs:
+            check_finite(np.zeros(1), rewards)
         return out, np.asarray(rewards, dtype=np.float32), dones, infos
 
     def reset(self) -> np.ndarray:  # type: ignore[override]
         obs = self.venv.reset()
         assert isinstance(obs, np.ndarray), "StreamNormalize supports array observations only"
         self.old_obs = obs
-        self.returns = np.zeros(self.num_envs)
+        self.reward_scaler.reset(self.num_envs)
         self._elapsed = np.zeros(self.num_envs, dtype=np.int64)
         out = np.empty((self.num_envs, *self.observation_space.shape), dtype=np.float32)
         for i in range(self.num_envs):

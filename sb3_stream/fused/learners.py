@@ -455,11 +455,9 @@ class FusedACLearner(ACLearner):
             with torch.no_grad():
                 obs_t = torch.as_tensor(obs)
                 try:
-                    features = policy.extract_features(obs_t)  # (actor, critic) features when not shared
-                    if isinstance(features, tuple):
-                        features = features[0]
-                    latent = policy.mlp_extractor.forward_actor(features)
-                    values = policy.predict_values(obs_t)
+                    # the networks after the observation normalization stage (the kernels' inputs)
+                    latent = policy.mlp_extractor.forward_actor(policy.pi_features_extractor(obs_t))
+                    values = policy.critic_value(obs_t)
                 except Exception as err:  # an unusual policy: let the caller fall back to autograd
                     raise UnsupportedNetwork(f"the policy's torch forward pass failed: {err}") from None
                 if self._dist == k.GAUSSIAN:
@@ -478,11 +476,8 @@ class FusedACLearner(ACLearner):
 
     def _verify_distribution(self, obs_t: torch.Tensor, out_a: np.ndarray) -> None:
         """Check the policy's own action distribution against the fused heads (when it exposes one)."""
-        get_distribution = getattr(self.policy, "get_distribution", None)
-        if get_distribution is None:
-            return
         try:
-            dist = get_distribution(obs_t).distribution
+            dist = self.policy.actor_distribution(obs_t).distribution  # type: ignore[operator]
         except Exception:  # not every policy implements it; the heads were checked above
             return
         if self._dist == self._k.GAUSSIAN:

@@ -10,13 +10,14 @@ from gymnasium import spaces
 from stable_baselines3.common.distributions import CategoricalDistribution, DiagGaussianDistribution, Distribution
 from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, FlattenExtractor
-from stable_baselines3.common.type_aliases import Schedule
+from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.common.utils import ConstantSchedule
 from torch import nn
 
 from sb3_stream.common.init import lecun_init_, sparse_init_
 from sb3_stream.common.layers import LayerNormLeakyReLU, LeakyReLU
 from sb3_stream.common.optim import ObGD
+from sb3_stream.common.policies import NormalizedInputPolicy
 from sb3_stream.common.torch_layers import with_layer_norm_switch
 
 
@@ -37,12 +38,17 @@ class SoftplusGaussianDistribution(DiagGaussianDistribution):
         return self
 
 
-class StreamACPolicy(ActorCriticPolicy):
+class StreamACPolicy(NormalizedInputPolicy, ActorCriticPolicy):
     """
-    Actor-critic policy of Stream AC(λ): separate actor and critic MLPs (default 128×128) with
-    LayerNorm before each LeakyReLU, a Gaussian head (mean + softplus std) for Box actions or a
-    softmax head for Discrete actions, SparseInit, and a two-group stream optimizer
-    (group 0 = actor with ``actor_kappa``, group 1 = critic with ``critic_kappa``).
+    Actor-critic policy of Stream AC(λ): Welford observation normalization as the first, non-trainable
+    stage (``obs_normalizer``, shared by both networks), then separate actor and critic MLPs (default
+    128×128) with LayerNorm before each LeakyReLU, a Gaussian head (mean + softplus std) for Box actions
+    or a softmax head for Discrete actions, SparseInit, and a two-group stream optimizer (group 0 =
+    actor with ``actor_kappa``, group 1 = critic with ``critic_kappa``).
+
+    Every SB3 entry point (``predict``, ``forward``, ``get_distribution``, ``predict_values``,
+    ``evaluate_actions``) takes the environment's own observations; :meth:`actor_distribution` and
+    :meth:`critic_value` take network inputs (normalized observations, as the learn loop has them).
 
     :param observation_space: observation space
     :param action_space: action space (Box or Discrete)
@@ -63,6 +69,8 @@ class StreamACPolicy(ActorCriticPolicy):
     :param optimizer_class: stream optimizer class (``ObGD`` by default)
     :param optimizer_kwargs: its keyword arguments (γ, λ, ...)
     :param ortho_init: must be False (SparseInit / LeCun initialization is used)
+    :param normalize_observations: Welford observation normalization (else the inputs are used as they are)
+    :param time_feature: the last observation entry is the time feature ``t/T − ½`` (never normalized)
     """
 
     def __init__(
@@ -84,6 +92,8 @@ class StreamACPolicy(ActorCriticPolicy):
         optimizer_class: type[torch.optim.Optimizer] = ObGD,
         optimizer_kwargs: dict[str, Any] | None = None,
         ortho_init: bool = False,
+        normalize_observations: bool = True,
+        time_feature: bool = False,
         **kwargs: Any,
     ) -> None:
         if share_features_extractor:
@@ -125,6 +135,7 @@ class StreamACPolicy(ActorCriticPolicy):
             optimizer_kwargs=optimizer_kwargs,
             **kwargs,
         )
+        self._build_normalizer(normalize_observations, time_feature)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
@@ -138,6 +149,7 @@ class StreamACPolicy(ActorCriticPolicy):
             sparsity=self.sparsity,
             actor_kappa=self.actor_kappa,
             critic_kappa=self.critic_kappa,
+            **self._normalizer_constructor_parameters(),
         )
         return data
 
@@ -183,6 +195,29 @@ class StreamACPolicy(ActorCriticPolicy):
         """Parameters w of the state-value network v̂."""
         modules = [self.vf_features_extractor, self.mlp_extractor.value_net, self.value_net]
         return [p for m in modules for p in m.parameters()]
+
+    # ------------------------------------------------------------------ observations → networks
+    def extract_features(  # type: ignore[override]
+        self, obs: PyTorchObs, features_extractor: BaseFeaturesExtractor | None = None
+    ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+        """Normalize the observations, then SB3's feature extraction (``forward``, ``evaluate_actions``)."""
+        return super().extract_features(self.obs_normalizer(obs), features_extractor)  # type: ignore[arg-type]
+
+    def get_distribution(self, obs: PyTorchObs) -> Distribution:
+        """π(·|S) for a batch of the environment's own observations."""
+        return self.actor_distribution(self.obs_normalizer(obs))  # type: ignore[arg-type]
+
+    def predict_values(self, obs: PyTorchObs) -> torch.Tensor:
+        """v̂(S) for a batch of the environment's own observations, shape ``(batch, 1)``."""
+        return self.critic_value(self.obs_normalizer(obs))  # type: ignore[arg-type]
+
+    def actor_distribution(self, x: torch.Tensor) -> Distribution:
+        """π(·|S) from network inputs ``x`` (normalized observations)."""
+        return super().get_distribution(x)
+
+    def critic_value(self, x: torch.Tensor) -> torch.Tensor:
+        """v̂(S) from network inputs ``x`` (normalized observations), shape ``(batch, 1)``."""
+        return super().predict_values(x)
 
     def _get_action_dist_from_latent(self, latent_pi: torch.Tensor) -> Distribution:
         if isinstance(self.action_dist, SoftplusGaussianDistribution):

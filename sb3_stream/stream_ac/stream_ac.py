@@ -14,7 +14,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 from sb3_stream.common.base import StreamAlgorithm, sign
 from sb3_stream.common.learner import ACLearner, ACUpdateInfo
 from sb3_stream.common.learners import select_learner
-from sb3_stream.common.optim import StreamOptimizer, get_stream_optimizer_class
+from sb3_stream.common.optim import StreamOptimizer
 from sb3_stream.stream_ac.policies import CnnPolicy, MlpPolicy, StreamACPolicy
 
 SelfStreamAC = TypeVar("SelfStreamAC", bound="StreamAC")
@@ -59,7 +59,7 @@ class AutogradACLearner(ACLearner):
 
     def act(self, obs: np.ndarray, noise: np.ndarray) -> np.ndarray:
         with torch.no_grad():
-            dist: Any = self.policy.get_distribution(self._tensor(obs)).distribution
+            dist: Any = self.policy.actor_distribution(self._tensor(obs)).distribution
             if self.continuous:
                 action = dist.mean[0] + dist.stddev[0] * torch.as_tensor(noise, dtype=dist.mean.dtype)
                 return action.cpu().numpy()
@@ -79,10 +79,10 @@ class AutogradACLearner(ACLearner):
     ) -> ACUpdateInfo:
         policy, S = self.policy, self._tensor(obs)
         with torch.no_grad():
-            v_next = 0.0 if terminated else float(policy.predict_values(self._tensor(next_obs)))
-        v = policy.predict_values(S).sum()  # v̂(S, w)
+            v_next = 0.0 if terminated else float(policy.critic_value(self._tensor(next_obs)))
+        v = policy.critic_value(S).sum()  # v̂(S, w)
         delta = reward + self.gamma * v_next - float(v.detach())  # δ = R + γ v̂(S′) − v̂(S)
-        dist = policy.get_distribution(S)
+        dist = policy.actor_distribution(S)
         A = torch.as_tensor(action, device=self.device)[None]
         log_prob = dist.log_prob(A).sum()  # log π(A|S, θ)
         entropy = cast(torch.Tensor, dist.entropy()).sum()  # H(π(·|S, θ))
@@ -221,16 +221,7 @@ class StreamAC(StreamAlgorithm):
 
     def _setup_model(self) -> None:
         self._setup_stream_model()
-        optimizer_class = get_stream_optimizer_class(self.optimizer)
-        policy_kwargs = {
-            "layer_norm": self.layer_norm,
-            "sparse_init": self.sparse_init,
-            "actor_kappa": self.actor_kappa,
-            "critic_kappa": self.critic_kappa,
-            **self.policy_kwargs,
-            "optimizer_class": optimizer_class,
-            "optimizer_kwargs": {"gamma": self.gamma, "lamda": self.lamda, **self.optimizer_kwargs},
-        }
+        policy_kwargs = self._stream_policy_kwargs(actor_kappa=self.actor_kappa, critic_kappa=self.critic_kappa)
         policy = self.policy_class(self.observation_space, self.action_space, self.lr_schedule, **policy_kwargs)
         if not isinstance(policy, StreamACPolicy):
             raise TypeError(f"StreamAC needs a StreamACPolicy subclass, got {type(policy).__name__}")

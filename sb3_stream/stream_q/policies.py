@@ -18,16 +18,20 @@ from torch import nn
 from sb3_stream.common.init import lecun_init_, sparse_init_
 from sb3_stream.common.layers import LayerNormLeakyReLU, LeakyReLU
 from sb3_stream.common.optim import ObGD
+from sb3_stream.common.policies import NormalizedInputPolicy
 from sb3_stream.common.torch_layers import with_layer_norm_switch
 
 
-class StreamQPolicy(BasePolicy):
+class StreamQPolicy(NormalizedInputPolicy, BasePolicy):
     """
-    Action-value policy of the value-based stream-x algorithms: the network
+    Action-value policy of the value-based stream-x algorithms: Welford observation normalization as
+    the first, non-trainable stage (``obs_normalizer``), then the network
     ``q_net = nn.Sequential(features_extractor, Linear, act, …, Linear(n_outputs))`` (one module whose
-    leaf modules, in registration order, are the forward pass), SparseInit (or dense LeCun-uniform)
-    on every layer with zero biases, and a one-group stream optimizer (κ = ``kappa``). ``predict`` is
-    greedy (ties go to the lowest action index); the algorithms add ε-greedy exploration.
+    leaf modules, in registration order, are the forward pass; it takes normalized observations),
+    SparseInit (or dense LeCun-uniform) on every layer with zero biases, and a one-group stream optimizer
+    (κ = ``kappa``). ``predict``, ``forward`` and :meth:`q_values` take the environment's own
+    observations; ``predict`` is greedy (ties go to the lowest action index); the algorithms add ε-greedy
+    exploration.
 
     :param observation_space: observation space
     :param action_space: action space (Discrete unless ``n_outputs`` is given)
@@ -46,6 +50,8 @@ class StreamQPolicy(BasePolicy):
     :param optimizer_class: stream optimizer class (``ObGD`` by default)
     :param optimizer_kwargs: its keyword arguments (γ, λ, ...)
     :param n_outputs: number of network outputs (default: the number of discrete actions)
+    :param normalize_observations: Welford observation normalization (else the inputs are used as they are)
+    :param time_feature: the last observation entry is the time feature ``t/T − ½`` (never normalized)
     """
 
     def __init__(
@@ -65,6 +71,8 @@ class StreamQPolicy(BasePolicy):
         optimizer_class: type[torch.optim.Optimizer] = ObGD,
         optimizer_kwargs: dict[str, Any] | None = None,
         n_outputs: int | None = None,
+        normalize_observations: bool = True,
+        time_feature: bool = False,
     ) -> None:
         if n_outputs is None:
             if not isinstance(action_space, spaces.Discrete):
@@ -95,6 +103,7 @@ class StreamQPolicy(BasePolicy):
         self.sparsity = sparsity
         self.kappa = kappa
         self.n_outputs = n_outputs
+        self._build_normalizer(normalize_observations, time_feature)
         self._build(lr_schedule)
 
     def _build(self, lr_schedule: Schedule) -> None:
@@ -128,13 +137,14 @@ class StreamQPolicy(BasePolicy):
             optimizer_class=self.optimizer_class,
             optimizer_kwargs=self.optimizer_kwargs,
             n_outputs=self.n_outputs,
+            **self._normalizer_constructor_parameters(),
         )
         return data
 
     def q_values(self, obs: PyTorchObs) -> torch.Tensor:
-        """``q̂(S, ·)`` for a batch of observations (cast to float), shape ``(batch, n_outputs)``."""
+        """``q̂(S, ·)`` for a batch of the environment's own observations, shape ``(batch, n_outputs)``."""
         assert isinstance(obs, torch.Tensor)
-        return self.q_net(obs.float())
+        return self.q_net(self.obs_normalizer(obs))
 
     def forward(self, obs: PyTorchObs, deterministic: bool = True) -> torch.Tensor:
         return self._predict(obs, deterministic=deterministic)

@@ -39,7 +39,6 @@ from stable_baselines3.common.utils import LinearSchedule
 from sb3_stream.common.base import StreamAlgorithm, is_finite
 from sb3_stream.common.learner import ValueLearner
 from sb3_stream.common.learners import make_value_learner
-from sb3_stream.common.optim import get_stream_optimizer_class
 from sb3_stream.stream_q.policies import AtariPolicy, CnnPolicy, MinAtarPolicy, MlpPolicy, StreamQPolicy
 
 SelfStreamQ = TypeVar("SelfStreamQ", bound="StreamQ")
@@ -188,24 +187,13 @@ class StreamQ(StreamAlgorithm):
             self._setup_model()
 
     # ------------------------------------------------------------------ model
-    def _policy_kwargs(self) -> dict[str, Any]:
-        """Keyword arguments of the policy: the ablation switches, κ and the stream optimizer."""
-        return {
-            "layer_norm": self.layer_norm,
-            "sparse_init": self.sparse_init,
-            "kappa": self.kappa,
-            **self.policy_kwargs,
-            "optimizer_class": get_stream_optimizer_class(self.optimizer),
-            "optimizer_kwargs": {"gamma": self.gamma, "lamda": self.lamda, **self.optimizer_kwargs},
-        }
-
     def _setup_model(self) -> None:
         self._setup_stream_model()
         self.exploration_schedule = LinearSchedule(
             self.exploration_initial_eps, self.exploration_final_eps, self.exploration_fraction
         )
         self.policy = self.policy_class(  # type: ignore[assignment]
-            self.observation_space, self.action_space, self.lr_schedule, **self._policy_kwargs()
+            self.observation_space, self.action_space, self.lr_schedule, **self._stream_policy_kwargs(kappa=self.kappa)
         )
         self.policy = self.policy.to(self.device)
         if not isinstance(self.policy, StreamQPolicy):

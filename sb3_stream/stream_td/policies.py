@@ -33,8 +33,8 @@ class StreamValuePolicy(StreamQPolicy):
         super().__init__(observation_space, action_space, lr_schedule, **kwargs)
 
     def predict_values(self, obs: PyTorchObs) -> torch.Tensor:
-        """``v̂(S)`` for a batch of (preprocessed) observations, shape ``(batch,)``."""
-        return self.q_net(obs)[:, 0]
+        """``v̂(S)`` for a batch of the environment's own observations, shape ``(batch,)``."""
+        return self.q_values(obs)[:, 0]
 
     def _predict(self, obs: PyTorchObs, deterministic: bool = True) -> torch.Tensor:
         raise NotImplementedError(

@@ -10,7 +10,7 @@ truncation); ``z ← γλ z + ∇v̂(S)``; ObGD step; trace zeroed after the upd
 - **Cumulant.** ``None``: the environment's reward. An ``int``: that entry of the flattened raw
   (unnormalized) next observation ``S′`` (the terminal observation at an episode end), i.e.
   "nexting". A callable ``cumulant(raw_next_obs, reward, info) -> float``. The cumulant replaces the
-  reward *below* the normalization wrapper (:class:`CumulantWrapper`), so reward scaling applies to
+  reward *below* the reward scaling wrapper (:class:`CumulantWrapper`), so reward scaling applies to
   it exactly as to a reward, and :meth:`StreamTD.predict_value` returns predictions in cumulant
   units (``v̂ · √(σ²_u + ε)``). ``infos[i]["env_reward"]`` keeps the original reward; the episode
   statistics (Monitor) still report environment rewards.
@@ -18,9 +18,9 @@ truncation); ``z ← γλ z + ∇v̂(S)``; ObGD step; trace zeroed after the upd
   action space seeded from the model's ``rng``, saved with the model). A callable
   ``behavior_policy(raw_obs) -> action`` receiving the *raw* observation of the single env (shape
   ``obs_shape``, before normalization). An SB3 model: ``model.predict(raw_obs[None],
-  deterministic=False)``, where ``raw_obs`` is first passed through the model's own
-  ``VecNormalize.normalize_obs`` when the model has one (so a model trained with normalization sees
-  observations like in its training; a time feature is not added). The model is not saved with the
+  deterministic=False)``: a stream-x model normalizes the raw observation inside its policy; an SB3
+  model trained with a ``VecNormalize`` gets it through that wrapper's ``normalize_obs`` first (a time
+  feature is not added). The model is not saved with the
   ``StreamTD`` model: pass ``behavior_policy=...`` to :meth:`StreamTD.load`.
 - **predict().** ``StreamTD`` has no policy of its own: :meth:`StreamTD.predict` raises
   ``NotImplementedError``; use :meth:`StreamTD.predict_value` (or :attr:`StreamTD.last_prediction`,
@@ -48,7 +48,6 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 from sb3_stream.common.base import StreamAlgorithm, is_finite
 from sb3_stream.common.learner import ValueLearner
 from sb3_stream.common.learners import make_value_learner
-from sb3_stream.common.optim import get_stream_optimizer_class
 from sb3_stream.stream_td.policies import CnnValuePolicy, MlpPolicy, StreamValuePolicy
 
 SelfStreamTD = TypeVar("SelfStreamTD", bound="StreamTD")
@@ -75,7 +74,7 @@ def _check_cumulant(cumulant: Any) -> None:
 class CumulantWrapper(VecEnvWrapper):
     """
     Replace the reward by a cumulant computed from the raw transition (placed below the
-    normalization wrapper, so that reward scaling applies to the cumulant).
+    reward scaling wrapper, so that reward scaling applies to the cumulant).
 
     :param venv: the (raw) vectorized environment
     :param cumulant: an int (index of the flattened raw next observation) or a callable
@@ -239,7 +238,7 @@ class StreamTD(StreamAlgorithm):
 
     # ------------------------------------------------------------------ environment
     def _wrap_stream_env(self) -> None:
-        """Insert the :class:`CumulantWrapper` below the normalization wrapper, then wrap as usual."""
+        """Insert the :class:`CumulantWrapper` below the reward scaling wrapper, then wrap as usual."""
         assert self.env is not None
         if self.cumulant is not None and _find_wrapper(self.env, CumulantWrapper) is None:
             if unwrap_vec_normalize(self.env) is not None:
@@ -254,14 +253,7 @@ class StreamTD(StreamAlgorithm):
     # ------------------------------------------------------------------ model
     def _setup_model(self) -> None:
         self._setup_stream_model()
-        policy_kwargs = {
-            "layer_norm": self.layer_norm,
-            "sparse_init": self.sparse_init,
-            "kappa": self.kappa,
-            **self.policy_kwargs,
-            "optimizer_class": get_stream_optimizer_class(self.optimizer),
-            "optimizer_kwargs": {"gamma": self.gamma, "lamda": self.lamda, **self.optimizer_kwargs},
-        }
+        policy_kwargs = self._stream_policy_kwargs(kappa=self.kappa)
         self.policy = self.policy_class(  # type: ignore[assignment]
             self.observation_space, self.action_space, self.lr_schedule, **policy_kwargs
         )
@@ -283,16 +275,11 @@ class StreamTD(StreamAlgorithm):
         return excluded
 
     # ------------------------------------------------------------------ acting
-    def _raw_observation(self, obs: np.ndarray) -> np.ndarray:
-        """The unnormalized observation matching ``obs`` (what the behaviour policy sees), shape ``(1, ...)``."""
-        norm = self._vec_normalize_env
-        return norm.get_original_obs() if norm is not None else obs  # type: ignore[return-value]
-
     def _stream_step(self, obs: np.ndarray) -> tuple[None, np.ndarray]:
         behavior = self.behavior_policy
         if behavior is None:
             return None, np.array([self._random_action_space.sample()])
-        raw_obs = self._raw_observation(obs)
+        raw_obs: np.ndarray = self._last_obs  # type: ignore[assignment]  # the env's own observation
         if isinstance(behavior, BaseAlgorithm):
             behavior_norm = behavior.get_vec_normalize_env()
             if behavior_norm is not None:
@@ -304,10 +291,7 @@ class StreamTD(StreamAlgorithm):
     # ------------------------------------------------------------------ learning
     def _cumulant_scale(self) -> float:
         """``√(σ²_u + ε)``: the factor from scaled-reward units back to cumulant units."""
-        norm = self._vec_normalize_env
-        if norm is None:
-            return 1.0
-        return float(norm.unnormalize_reward(np.ones(1))[0])
+        return self.reward_scaler.std if self.scale_rewards and self.reward_scaler is not None else 1.0
 
     def _stream_update(
         self,
@@ -356,8 +340,8 @@ class StreamTD(StreamAlgorithm):
         """
         The prediction ``v̂(S) · √(σ²_u + ε)`` of ``G = Σ_k γ^k c_{t+k+1}`` in cumulant units.
 
-        :param observation: one observation or a batch, normalized like the training env's (as returned
-            by the wrapped env, e.g. ``model.get_env()``)
+        :param observation: one observation or a batch, as the environment returns them (the policy
+            normalizes them with the statistics it learned)
         :return: float64 array of shape ``(batch,)``, or ``()`` for a single observation
         """
         obs = np.asarray(observation, dtype=np.float32)
