@@ -2,9 +2,18 @@
 
 from sb3_stream.common.init import lecun_init_, sparse_init_
 from sb3_stream.common.layers import LayerNormLeakyReLU
-from sb3_stream.common.normalize import StreamNormalize, WelfordMeanVar
+from sb3_stream.common.normalize import (
+    ObservationNormalizer,
+    RewardScaler,
+    StreamNormalize,
+    TimeFeature,
+    VecScaleReward,
+    VecTimeFeature,
+    WelfordMeanVar,
+)
 from sb3_stream.common.optim import AdaptiveObGD, ObGD, TraceAdam, TraceSGD
 from sb3_stream.common.utils import DivergenceError
+from sb3_stream.export import export
 from sb3_stream.stream_ac import StreamAC
 from sb3_stream.stream_q import StreamQ
 from sb3_stream.stream_sarsa import StreamSARSA
@@ -17,15 +26,21 @@ __all__ = [
     "DivergenceError",
     "LayerNormLeakyReLU",
     "ObGD",
+    "ObservationNormalizer",
+    "RewardScaler",
     "StreamAC",
     "StreamNormalize",
     "StreamQ",
     "StreamSARSA",
     "StreamTD",
+    "TimeFeature",
     "TraceAdam",
     "TraceSGD",
+    "VecScaleReward",
+    "VecTimeFeature",
     "WelfordMeanVar",
     "__version__",
+    "export",
     "lecun_init_",
     "sparse_init_",
 ]

@@ -221,7 +221,7 @@ def _zoo_model(algo: str, env_id: str, tmp_path: Path, hyperparams: dict[str, An
 
 
 def _components(model: Any) -> dict[str, Any]:
-    wrapper = unwrap_vec_normalize(model.env)
+    assert unwrap_vec_normalize(model.env) is None  # the stream models normalize inside their policies
     weights = [m.weight for m in linear_layers(model)]
     return {
         "optimizer": type(model.policy.optimizer).__name__,
@@ -229,8 +229,8 @@ def _components(model: Any) -> dict[str, Any]:
         "lamda": model.policy.optimizer.param_groups[0]["lamda"],
         "layer_norm": any(isinstance(m, LayerNormLeakyReLU) for m in model.policy.modules()),
         "sparse": float(np.mean([float((w == 0).float().mean()) for w in weights])) > 0.8,
-        "norm_obs": bool(getattr(wrapper, "norm_obs", False)),
-        "norm_reward": bool(getattr(wrapper, "norm_reward", False)),
+        "norm_obs": model.policy.obs_normalizer.enabled,
+        "norm_reward": isinstance(model.env, VecScaleReward),
     }
 
 

@@ -78,8 +78,8 @@ def test_sweep_runs_every_run_and_survives_a_failing_one(swept: tuple[Path, Any,
         assert done["status"] == "done" and done["timesteps"] == 300
         for name in ("model.zip", "0.monitor.csv", EPISODES_FILE, "config.yml", "spec.json"):
             assert (run / name).is_file(), (key, name)
-        # StreamNormalize statistics for the stream algorithm; classic SARSA(λ) on CartPole has none
-        assert (run / "vecnormalize.pkl").is_file() == key.startswith("stream_q")
+        # the stream algorithms' statistics are in model.zip: no VecNormalize file for any of them
+        assert not (run / "vecnormalize.pkl").exists()
         assert len(list((run / "tb").glob("*/events.out.tfevents.*"))) == 1
         assert latest_checkpoint(run) is not None
         steps = np.loadtxt(run / EPISODES_FILE, delimiter=",", skiprows=1, ndmin=2)[:, 0]

@@ -5,7 +5,6 @@ from __future__ import annotations
 import contextlib
 import inspect
 import io
-import pickle
 from pathlib import Path
 from typing import Any
 
@@ -14,8 +13,9 @@ import pytest
 import yaml
 from stable_baselines3.common.vec_env import VecNormalize, unwrap_vec_normalize
 
+from sb3_stream import StreamAC, StreamQ, StreamSARSA
 from sb3_stream.common.layers import LayerNormLeakyReLU
-from sb3_stream.common.normalize import StreamNormalize
+from sb3_stream.common.normalize import find_time_feature
 from sb3_stream.zoo import ALGO_ENTRIES, config_dir, ensure_env_registered, env_family, install, main
 from sb3_stream.zoo.manager import make_manager
 from sb3_stream.zoo.registry import extra_hint, repo_config_dir
@@ -39,6 +39,7 @@ ZOO_KEYS = {
 #: keep model construction cheap: replay buffers of the batch baselines are shrunk for the build tests
 SMALL_BUFFERS = {"buffer_size": 1000, "learning_starts": 0}
 STREAM_ALGOS = ("stream_ac", "stream_q", "stream_sarsa")
+STREAM_CLASSES = {"stream_ac": StreamAC, "stream_q": StreamQ, "stream_sarsa": StreamSARSA}
 FAST = "backend:'autograd'"  # no numba compilation in short tests
 
 
@@ -85,22 +86,38 @@ def test_cli_train_continue_enjoy(algo: str, tmp_path: Path) -> None:
     for name in ("CartPole-v1.zip", "0.monitor.csv", "evaluations.npz", "best_model.zip", "rl_model_150_steps.zip"):
         assert (run / name).is_file(), name
     assert list((tb / "CartPole-v1").glob("*/events.out.tfevents.*"))
-    config = yaml.load((run / "CartPole-v1" / "config.yml").read_text(), Loader=yaml.UnsafeLoader)
-    assert dict(config)["normalize"] is True  # StreamNormalize is recorded, so enjoy / -i reload it
-    with (run / "CartPole-v1" / "vecnormalize.pkl").open("rb") as handle:
-        stats = pickle.load(handle)
-    assert isinstance(stats, StreamNormalize) and stats.obs_rms.count >= 300
+    config = dict(yaml.load((run / "CartPole-v1" / "config.yml").read_text(), Loader=yaml.UnsafeLoader))
+    # what was used: the statistics are in the model zip (no VecNormalize, no vecnormalize.pkl)
+    assert "normalize" not in config and config["normalize_observations"] is True
+    assert config["time_feature"] is (algo == "stream_ac")
+    assert ("vec_env_wrapper" in config) is (algo == "stream_ac")  # enjoy appends the time feature
+    assert not (run / "CartPole-v1" / "vecnormalize.pkl").exists()
+    cls = STREAM_CLASSES[algo]
+    first = cls.load(run / "CartPole-v1.zip")
+    assert int(first.policy.obs_normalizer.count) >= 300
 
-    # -i: continue from the saved model and its normalization statistics
+    # -i: continue from the saved model, its observation and reward statistics
     out = _run(["train", *common, "-n", "200", "--seed", "2", "--eval-freq", "-1", "-i", str(run / "CartPole-v1.zip")])
-    assert "Loading saved StreamNormalize statistics" in out and "Loading pretrained agent" in out
-    with (logs / algo / "CartPole-v1_2" / "CartPole-v1" / "vecnormalize.pkl").open("rb") as handle:
-        continued = pickle.load(handle)
-    assert continued.obs_rms.count >= stats.obs_rms.count + 200
+    assert "Loading pretrained agent" in out
+    continued = cls.load(logs / algo / "CartPole-v1_2" / "CartPole-v1.zip")
+    assert int(continued.policy.obs_normalizer.count) >= int(first.policy.obs_normalizer.count) + 200
+    assert continued.reward_scaler.ret_rms.count == first.reward_scaler.ret_rms.count + 200
 
     out = _run(["enjoy", "--algo", algo, "--env", "CartPole-v1", "-f", str(logs), "--no-render", "-n", "600"])
-    assert "Loading running average" in out
+    assert "Loading running average" not in out
     assert "Episode Reward" in out or "Mean reward" in out
+
+
+def test_cli_normalize_false_turns_normalization_off(tmp_path: Path) -> None:
+    logs = tmp_path / "logs"
+    params = ["-params", FAST, "normalize:False"]
+    _run(["train", "--algo", "stream_q", "--env", "CartPole-v1", "-f", str(logs), "-n", "200", *params])
+    run = logs / "stream_q" / "CartPole-v1_1"
+    config = dict(yaml.load((run / "CartPole-v1" / "config.yml").read_text(), Loader=yaml.UnsafeLoader))
+    assert config["normalize_observations"] is False and config["scale_rewards"] is False
+    model = StreamQ.load(run / "CartPole-v1.zip")
+    assert not model.policy.obs_normalizer.enabled and int(model.policy.obs_normalizer.count) == 0
+    assert not model.scale_rewards
 
 
 def test_cli_plot_train(tmp_path: Path) -> None:
@@ -159,20 +176,24 @@ def _build(algo: str, env_id: str, tmp_path: Path, **hyperparams: Any) -> tuple[
     return result[0], manager
 
 
-def test_stream_algos_get_stream_normalize_and_baselines_vecnormalize(tmp_path: Path) -> None:
+def test_stream_algos_own_their_normalization_and_baselines_get_vecnormalize(tmp_path: Path) -> None:
     model, manager = _build("stream_ac", "Hopper-v4", tmp_path / "a", **{"backend": "autograd"})
-    wrapper = unwrap_vec_normalize(model.env)
-    assert isinstance(wrapper, StreamNormalize) and model.normalization_env is wrapper
-    assert wrapper.norm_obs and wrapper.norm_reward and wrapper.time_feature and wrapper.max_episode_steps == 1000
+    assert unwrap_vec_normalize(model.env) is None and model.get_vec_normalize_env() is None
+    assert model.policy.obs_normalizer.enabled and model.scale_rewards
+    assert model.uses_time_feature and model.time_limit == manager.time_feature_limit == 1000
     assert model.observation_space.shape == (12,)  # 11 + time feature
 
     model, _ = _build("classic_ac", "Hopper-v4", tmp_path / "b")
-    wrapper = unwrap_vec_normalize(model.env)
-    assert isinstance(wrapper, StreamNormalize)  # time feature only
-    assert not wrapper.norm_obs and not wrapper.norm_reward and wrapper.time_feature
+    assert unwrap_vec_normalize(model.env) is None and model.uses_time_feature  # time feature only
+    assert not model.policy.obs_normalizer.enabled and not model.scale_rewards
 
     model, manager = _build("classic_q", "CartPole-v1", tmp_path / "c")  # no time feature, nothing to wrap
-    assert unwrap_vec_normalize(model.env) is None and not manager.normalize
+    assert not model.uses_time_feature and manager.time_feature_limit is None
+
+    model, _ = _build("stream_q", "CartPole-v1", tmp_path / "d", normalize="dict(norm_obs=False)")
+    assert not model.policy.obs_normalizer.enabled and model.scale_rewards
+    with pytest.raises(ValueError, match="norm_obs"):
+        _build("stream_q", "CartPole-v1", tmp_path / "e", normalize="dict(clip_obs=5.0)")
 
     for algo in ("ppo", "ppo1"):
         model, _ = _build(algo, "Hopper-v4", tmp_path / algo)
@@ -180,7 +201,7 @@ def test_stream_algos_get_stream_normalize_and_baselines_vecnormalize(tmp_path: 
         assert type(wrapper) is VecNormalize
 
 
-def test_eval_env_is_frozen_and_gets_the_yaml_env_kwargs(tmp_path: Path) -> None:
+def test_eval_env_gets_the_time_feature_and_the_yaml_env_kwargs(tmp_path: Path) -> None:
     ensure_env_registered("MinAtar/Breakout-v1")
     manager = make_manager(
         "stream_ac",
@@ -194,7 +215,7 @@ def test_eval_env_is_frozen_and_gets_the_yaml_env_kwargs(tmp_path: Path) -> None
     with contextlib.redirect_stdout(io.StringIO()):
         model, _ = manager.setup_experiment()
     eval_env = manager.callbacks[-1].eval_env
-    assert isinstance(eval_env, StreamNormalize) and not eval_env.training and not eval_env.norm_reward
+    assert unwrap_vec_normalize(eval_env) is None and find_time_feature(eval_env) == 200
     assert eval_env.observation_space == model.observation_space
 
     manager = make_manager("dqn1", "ALE/Pong-v5", str(tmp_path / "atari"), n_timesteps=100, eval_freq=50)

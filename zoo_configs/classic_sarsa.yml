@@ -5,7 +5,6 @@
 default: &classic_sarsa
   policy: MlpPolicy
   n_timesteps: !!float 5e6
-  normalize: false
   learning_rate: !!float 1e-5
   gamma: 0.99
   lamda: 0.8
@@ -50,7 +49,7 @@ atari: &classic_sarsa_atari
   env_kwargs:
     frameskip: 1
     repeat_action_probability: 0.0
-  # uint8 frames as float32 (same values): without StreamNormalize nothing else casts them
+  # uint8 frames as float32 (same values), as for the other classic agents
   env_wrapper:
     - sb3_stream.zoo.wrappers.stream_atari_wrapper
     - sb3_stream.envs.dmc.Float32Observation

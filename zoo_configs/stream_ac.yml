@@ -1,15 +1,13 @@
 # Stream AC(λ) (paper Alg. 7): the paper's single hyperparameter set (App. F).
 # 128×128 LayerNorm + LeakyReLU actor and critic, SparseInit 90%, ObGD α = 1 (κ_π = 3, κ_v = 2), γ = 0.99,
-# λ = 0.8, entropy τ = 0.01; StreamNormalize (`normalize: true`) does the Welford observation
-# normalization, reward scaling and time feature. 20M steps on MuJoCo / DMC (use -n to shorten).
+# λ = 0.8, entropy τ = 0.01; Welford observation normalization (inside the policy, saved in the
+# model zip), reward scaling and the time feature. 20M steps on MuJoCo / DMC (use -n to shorten).
 # Ablations: -params optimizer:"'Adam'" / layer_norm:False / sparse_init:False / normalize_observations:False
 # scale_rewards:False / lamda:0.0 (or a grid in sb3_stream/experiments/grids/).
 
 default: &stream_ac
   policy: MlpPolicy
   n_timesteps: !!float 2e7
-  # StreamNormalize: Welford observation normalization, reward scaling and the time feature
-  normalize: true
   learning_rate: 1.0
   gamma: 0.99
   lamda: 0.8
@@ -22,7 +20,7 @@ default: &stream_ac
   normalize_observations: true
   scale_rewards: true
   time_feature: auto
-  policy_kwargs: "dict(net_arch=dict(pi=[128, 128], vf=[128, 128]), sparsity=0.9)"
+  policy_kwargs: "dict(net_arch=dict(pi=[128, 128], vf=[128, 128]))"  # SparseInit sparsity 0.9 (the default)
 
 # === MuJoCo Gym (paper Fig. 2, 3, 5, 11, 12, 14) ===
 Hopper-v4: *stream_ac

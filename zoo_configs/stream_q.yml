@@ -1,13 +1,12 @@
 # Stream Q(λ) (paper Alg. 8): the paper's single hyperparameter set (App. F).
 # LayerNorm + LeakyReLU networks (MinAtar: conv 16 3×3 → FC 128; Atari: 3 convs → FC 256 → FC 128; MLP
 # 128×128 otherwise), SparseInit 90%, ObGD α = 1, κ = 2, γ = 0.99, λ = 0.8, ε-greedy 1.0 → 0.01 reached
-# at 5% of the steps; StreamNormalize (`normalize: true`): observation normalization and reward scaling,
-# no time feature. 5M steps on MinAtar, 50M steps (200M frames) on Atari.
+# at 5% of the steps; observation normalization (inside the policy, saved in the model zip) and reward
+# scaling, no time feature. 5M steps on MinAtar, 50M steps (200M frames) on Atari.
 
 default: &stream_q
   policy: MlpPolicy
   n_timesteps: !!float 5e6
-  normalize: true
   learning_rate: 1.0
   gamma: 0.99
   lamda: 0.8

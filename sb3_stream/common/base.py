@@ -12,6 +12,7 @@ Subclasses implement three hooks:
 
 from __future__ import annotations
 
+import inspect
 import io
 import math
 import pathlib
@@ -35,6 +36,7 @@ from stable_baselines3.common.utils import safe_mean
 from stable_baselines3.common.vec_env import VecEnv, unwrap_vec_normalize
 from stable_baselines3.common.vec_env.patch_gym import _patch_env
 
+from sb3_stream.common.checks import check_keywords, check_policy_kwargs
 from sb3_stream.common.normalize import (
     RewardScaler,
     VecScaleReward,
@@ -142,6 +144,7 @@ class StreamAlgorithm(BaseAlgorithm):
     :param seed: seed for the pseudo random generators
     :param device: device for the networks; stream learning runs best on ``"cpu"``
     :param _init_setup_model: whether or not to build the network at the creation of the instance
+    :param kwargs: nothing else is accepted (an unknown keyword raises a ``TypeError`` with a hint)
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {}
@@ -173,7 +176,12 @@ class StreamAlgorithm(BaseAlgorithm):
         seed: int | None = None,
         device: torch.device | str = "cpu",
         _init_setup_model: bool = True,
+        **kwargs: Any,
     ) -> None:
+        # no silently dropped settings: unknown keywords and policy_kwargs the policies cannot honour raise
+        check_keywords(type(self).__name__, kwargs, inspect.signature(type(self).__init__).parameters)
+        family = next(c.__name__ for c in type(self).__mro__ if c.__module__.startswith("sb3_stream."))
+        check_policy_kwargs(family, policy_kwargs, sparse_init=sparse_init)
         if not (0.0 <= gamma <= 1.0):
             raise ValueError(f"Invalid gamma={gamma!r}: expected a number in [0, 1]")
         if not (0.0 <= lamda <= 1.0):

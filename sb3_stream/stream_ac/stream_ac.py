@@ -143,6 +143,8 @@ class StreamAC(StreamAlgorithm):
     :param seed: random seed
     :param device: torch device (``"cpu"`` recommended)
     :param _init_setup_model: build the networks at creation
+    :param kwargs: nothing else is accepted: an unknown keyword raises a ``TypeError`` with a "did you mean"
+        hint (``lambda`` → ``lamda``, ``ent_coef`` → ``entropy_coef``, ...)
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
@@ -177,6 +179,7 @@ class StreamAC(StreamAlgorithm):
         seed: int | None = None,
         device: torch.device | str = "cpu",
         _init_setup_model: bool = True,
+        **kwargs: Any,
     ) -> None:
         if not (entropy_coef >= 0.0 and math.isfinite(entropy_coef)):
             raise ValueError(f"Invalid entropy_coef={entropy_coef!r}: expected a finite number >= 0")
@@ -215,6 +218,7 @@ class StreamAC(StreamAlgorithm):
             seed=seed,
             device=device,
             _init_setup_model=False,
+            **kwargs,
         )
         if _init_setup_model:
             self._setup_model()

@@ -100,6 +100,8 @@ class StreamQ(StreamAlgorithm):
     :param seed: random seed
     :param device: torch device (``"cpu"`` recommended)
     :param _init_setup_model: build the network at creation
+    :param kwargs: nothing else is accepted: an unknown keyword raises a ``TypeError`` with a "did you mean"
+        hint (``lambda`` → ``lamda``, ``ent_coef`` → ``entropy_coef``, ...)
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
@@ -142,6 +144,7 @@ class StreamQ(StreamAlgorithm):
         seed: int | None = None,
         device: torch.device | str = "cpu",
         _init_setup_model: bool = True,
+        **kwargs: Any,
     ) -> None:
         for name, value in (
             ("exploration_initial_eps", exploration_initial_eps),
@@ -182,6 +185,7 @@ class StreamQ(StreamAlgorithm):
             seed=seed,
             device=device,
             _init_setup_model=False,
+            **kwargs,
         )
         if _init_setup_model:
             self._setup_model()

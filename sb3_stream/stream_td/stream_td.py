@@ -160,6 +160,8 @@ class StreamTD(StreamAlgorithm):
     :param seed: random seed
     :param device: torch device (``"cpu"`` recommended)
     :param _init_setup_model: build the network at creation
+    :param kwargs: nothing else is accepted: an unknown keyword raises a ``TypeError`` with a "did you mean"
+        hint (``lambda`` → ``lamda``, ``ent_coef`` → ``entropy_coef``, ...)
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
@@ -196,6 +198,7 @@ class StreamTD(StreamAlgorithm):
         seed: int | None = None,
         device: torch.device | str = "cpu",
         _init_setup_model: bool = True,
+        **kwargs: Any,
     ) -> None:
         _check_cumulant(cumulant)
         if not (behavior_policy is None or callable(behavior_policy) or isinstance(behavior_policy, BaseAlgorithm)):
@@ -232,6 +235,7 @@ class StreamTD(StreamAlgorithm):
             seed=seed,
             device=device,
             _init_setup_model=False,
+            **kwargs,
         )
         if _init_setup_model:
             self._setup_model()

@@ -8,14 +8,15 @@ saving — is the zoo's own code):
 - **configs**: without ``--conf-file`` the hyperparameters come from ``zoo_configs/<algo>.yml``
   (:func:`sb3_stream.zoo.registry.default_config_file`), falling back to rl_zoo3's ``hyperparams/``
   for names the repository has no file for;
-- **normalization** (stream-x algorithms only): the zoo builds
-  :class:`~sb3_stream.common.normalize.StreamNormalize` instead of SB3's ``VecNormalize``, configured
-  by the algorithm's own switches ``normalize_observations``, ``scale_rewards``, ``time_feature`` and
-  ``gamma`` (a ``normalize: "dict(...)"`` entry overrides ``norm_obs`` / ``norm_reward`` /
-  ``time_feature`` / ``epsilon``). It is built whenever it does anything — with ``normalize: true``, or
-  implied by the switches — so the zoo always saves ``vecnormalize.pkl`` and records ``normalize: true``
-  in ``config.yml``: ``enjoy`` and ``-i`` then reload the same statistics. The SB3 baselines keep
-  SB3's ``VecNormalize``;
+- **normalization** (stream-x algorithms only): no ``VecNormalize``. The observation statistics are part
+  of the policy and the reward scaling statistics part of the model, so both travel in the model zip
+  (``enjoy``, ``-i`` and an export work from it; there is no ``vecnormalize.pkl``). A ``normalize`` entry
+  (YAML or ``-params``) sets the algorithm's switches: ``true`` / ``false`` → ``normalize_observations``
+  and ``scale_rewards``; ``"dict(norm_obs=..., norm_reward=...)"`` → each. The time feature is a
+  :class:`~sb3_stream.common.normalize.VecTimeFeature` on the training and evaluation envs when the
+  ``time_feature`` switch resolves on; ``config.yml`` records the switches as used and the time feature
+  as a ``vec_env_wrapper``, so ``enjoy`` rebuilds the same observations. The SB3 baselines keep SB3's
+  ``VecNormalize``;
 - **evaluation env kwargs**: the eval env gets the YAML's ``env_kwargs`` too (rl_zoo3 2.9.2 passes
   them only when ``--env-kwargs`` is given on the command line, which breaks envs that need them,
   e.g. ``frameskip: 1`` for the paper's Atari preprocessing);
@@ -35,11 +36,13 @@ from rl_zoo3.utils import ALGOS
 from stable_baselines3.common.utils import ConstantSchedule
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
-from sb3_stream.common.normalize import StreamNormalize
+from sb3_stream.common.normalize import VecTimeFeature, find_time_feature, time_limit_of
 from sb3_stream.zoo.registry import default_config_file, is_stream_algo, policy_kwargs_namespace
 
-#: keys of a ``normalize: "dict(...)"`` entry that StreamNormalize understands
-STREAM_NORMALIZE_KEYS = ("norm_obs", "norm_reward", "time_feature", "epsilon", "max_episode_steps")
+#: keys of a ``normalize: "dict(...)"`` entry for a stream algorithm, and the switch each one sets
+STREAM_NORMALIZE_KEYS = {"norm_obs": "normalize_observations", "norm_reward": "scale_rewards"}
+#: the time feature wrapper as config.yml records it
+TIME_FEATURE_WRAPPER = "sb3_stream.common.normalize.VecTimeFeature"
 
 
 def algo_default(algo: str, name: str) -> Any:
@@ -71,8 +74,8 @@ class StreamExperimentManager(ExperimentManager):
         self.vecnormalize_path: str | None = None
         self.replay_buffer_path: str | None = None
         self.resume_monitor = False
-        #: keyword arguments of the training env's StreamNormalize (None: no wrapper)
-        self.stream_normalize_kwargs: dict[str, Any] | None = None
+        #: the time limit of the time feature the stream algorithm uses (None: no time feature)
+        self.time_feature_limit: int | None = None
         self._algo_hyperparams: dict[str, Any] = {}
 
     # ------------------------------------------------------------------ hyperparameters
@@ -85,8 +88,8 @@ class StreamExperimentManager(ExperimentManager):
                 )
             if isinstance(hyperparams.get("optimizer_kwargs"), str):
                 hyperparams["optimizer_kwargs"] = eval(hyperparams["optimizer_kwargs"], policy_kwargs_namespace())
-        # the zoo's normalize handling needs the raw entry; keep a copy of what the model will get
-        normalize_entry = hyperparams.get("normalize", False)
+            if "normalize" in hyperparams:  # the model normalizes: the entry only sets its switches
+                hyperparams.update(self._normalize_switches(hyperparams.pop("normalize")))
         processed, env_wrapper, callbacks, vec_env_wrapper = super()._preprocess_hyperparams(hyperparams)
         if self._eval_env_kwargs_args is None:
             self.eval_env_kwargs = self.env_kwargs
@@ -95,41 +98,30 @@ class StreamExperimentManager(ExperimentManager):
             if isinstance(learning_rate, ConstantSchedule):
                 processed["learning_rate"] = float(learning_rate.val)
             self._algo_hyperparams = dict(processed)
-            self.stream_normalize_kwargs = self._stream_normalize_kwargs(normalize_entry)
         if self.resume_monitor:
             self.monitor_kwargs = {**self.monitor_kwargs, "override_existing": False}
         return processed, env_wrapper, callbacks, vec_env_wrapper
 
-    def _stream_normalize_kwargs(self, normalize_entry: Any) -> dict[str, Any]:
-        """StreamNormalize's arguments from the algorithm's switches and the ``normalize`` entry."""
+    @staticmethod
+    def _normalize_switches(entry: Any) -> dict[str, Any]:
+        """The stream algorithm's switches set by a ``normalize`` entry (``true`` / ``false`` / ``"dict(...)"``)."""
+        if isinstance(entry, str):
+            entry = eval(entry, policy_kwargs_namespace())
+        if isinstance(entry, bool):
+            return {"normalize_observations": entry, "scale_rewards": entry}
+        if isinstance(entry, dict) and set(entry) <= set(STREAM_NORMALIZE_KEYS):
+            return {STREAM_NORMALIZE_KEYS[key]: bool(value) for key, value in entry.items()}
+        raise ValueError(
+            f"Invalid normalize entry {entry!r} for a stream algorithm: expected true, false or a dict with keys "
+            f"{sorted(STREAM_NORMALIZE_KEYS)} (or set normalize_observations / scale_rewards / time_feature directly)"
+        )
+
+    def _switch(self, name: str) -> Any:
+        """The value of the stream algorithm's constructor argument ``name`` (hyperparameters, else default)."""
         hp = self._algo_hyperparams
-
-        def switch(name: str) -> Any:
-            return hp[name] if name in hp else algo_default(self.algo, name)
-
-        kwargs: dict[str, Any] = {
-            "norm_obs": bool(switch("normalize_observations")),
-            "norm_reward": bool(switch("scale_rewards")),
-            "time_feature": switch("time_feature"),
-            "gamma": float(switch("gamma")),
-        }
-        overrides = self.normalize_kwargs if self.normalize else {}
-        unknown = set(overrides) - {*STREAM_NORMALIZE_KEYS, "gamma"}
-        if unknown:
-            raise ValueError(
-                f"normalize entry {normalize_entry!r}: {sorted(unknown)} are not StreamNormalize arguments "
-                f"(expected a subset of {STREAM_NORMALIZE_KEYS})"
-            )
-        kwargs.update({k: v for k, v in overrides.items() if k != "gamma"})
-        return kwargs
+        return hp[name] if name in hp else algo_default(self.algo, name)
 
     # ------------------------------------------------------------------ environments
-    def _saved_stats_path(self) -> str | None:
-        if self.vecnormalize_path is not None:
-            return self.vecnormalize_path if os.path.exists(self.vecnormalize_path) else None
-        path = os.path.join(os.path.dirname(self.trained_agent), self.env_name, "vecnormalize.pkl")
-        return path if self.trained_agent and os.path.exists(path) else None
-
     def _maybe_normalize(self, env: VecEnv, eval_env: bool) -> VecEnv:
         if not self.is_stream:
             if self.vecnormalize_path is not None and os.path.exists(self.vecnormalize_path):
@@ -139,26 +131,20 @@ class StreamExperimentManager(ExperimentManager):
                     env.norm_reward = False
                 return env
             return super()._maybe_normalize(env, eval_env)
-        assert self.stream_normalize_kwargs is not None, "hyperparameters must be preprocessed first"
-        saved = self._saved_stats_path()
-        if saved is not None:
-            print(f"Loading saved StreamNormalize statistics from {saved}")
-            wrapped = VecNormalize.load(saved, env)
-        else:
-            wrapped = StreamNormalize(env, **self.stream_normalize_kwargs)
-            if not (wrapped.norm_obs or wrapped.norm_reward or wrapped.time_feature):
-                self.normalize = False
-                return env
-        self.normalize = True
-        if eval_env:
-            wrapped.training = False
-            wrapped.norm_reward = False
-        elif self.verbose > 0:
-            print(
-                f"StreamNormalize: norm_obs={wrapped.norm_obs}, norm_reward={wrapped.norm_reward}, "
-                f"time_feature={getattr(wrapped, 'time_feature', False)}"
-            )
-        return wrapped
+        # stream algorithms: the policy normalizes, the model scales rewards; only the time feature is a wrapper
+        wanted = self._switch("time_feature")
+        present = find_time_feature(env)
+        if present is not None or wanted is False:
+            self.time_feature_limit = present
+            return env
+        limit = time_limit_of(env)
+        one_d = len(env.observation_space.shape or ()) == 1
+        if wanted is True or (limit is not None and one_d):
+            env = VecTimeFeature(env, limit)  # raises a clear error for time_feature=True without a limit
+            self.time_feature_limit = env.max_episode_steps
+            if self.verbose > 0 and not eval_env:
+                print(f"Time feature t/T − ½ with T = {self.time_feature_limit}")
+        return env
 
     def _load_pretrained_agent(self, hyperparams: dict[str, Any], env: VecEnv) -> Any:
         model = super()._load_pretrained_agent(hyperparams, env)
@@ -168,8 +154,18 @@ class StreamExperimentManager(ExperimentManager):
 
     def _save_config(self, saved_hyperparams: dict[str, Any]) -> None:
         if self.is_stream:
-            # enjoy / -i read config.yml to decide whether to load vecnormalize.pkl
-            saved_hyperparams["normalize"] = bool(self.normalize)
+            # what was used: the normalization switches (the statistics are in the model zip) and the time
+            # feature as a vec_env_wrapper, so that enjoy builds the observations the policy was trained on
+            saved_hyperparams.pop("normalize", None)
+            for name in ("normalize_observations", "scale_rewards"):
+                saved_hyperparams[name] = bool(self._switch(name))
+            saved_hyperparams["time_feature"] = self.time_feature_limit is not None
+            if self.time_feature_limit is not None:
+                wrappers = saved_hyperparams.get("vec_env_wrapper") or []
+                wrappers = list(wrappers) if isinstance(wrappers, list) else [wrappers]
+                if not any(TIME_FEATURE_WRAPPER in str(w) for w in wrappers):
+                    wrappers.append({TIME_FEATURE_WRAPPER: {"max_episode_steps": self.time_feature_limit}})
+                saved_hyperparams["vec_env_wrapper"] = wrappers
         super()._save_config(saved_hyperparams)
 
 
