@@ -356,11 +356,20 @@ def test_learns_cartpole() -> None:
 
 @pytest.mark.slow
 def test_learns_inverted_pendulum() -> None:
-    """MuJoCo, continuous: budget 20k steps; the last 10 episodes average over 500 (random ≈ 5–10, cap 1000)."""
+    """
+    MuJoCo, continuous: budget 20k steps; the last 10 episodes average over 500 (random ≈ 5–10, cap 1000),
+    and so does the deterministic policy scored by ``evaluate_policy`` on a plain ``gym.make`` env (with the
+    time feature wrapper: the model normalizes the env's own observations itself).
+    """
     model = StreamAC("MlpPolicy", "InvertedPendulum-v4", seed=0)
     model.learn(20_000)
     returns = [ep["r"] for ep in model.ep_info_buffer][-10:]
     assert np.mean(returns) > 500, returns
+    from sb3_stream import TimeFeature
+
+    plain = TimeFeature(gym.make("InvertedPendulum-v4"))
+    mean, _ = evaluate_policy(model, plain, n_eval_episodes=5, deterministic=True)
+    assert mean > 500, mean
 
 
 def test_policy_alone_saves_and_loads(tmp_path) -> None:
