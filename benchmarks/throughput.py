@@ -3,7 +3,8 @@ Throughput benchmark: end-to-end environment steps per second, all in one proces
 
 For StreamAC on HalfCheetah-v4 and StreamQ on MinAtar Breakout and CartPole-v1 it measures the fused and
 the autograd backend, the environment floor (a random-policy loop through the very same wrappers:
-Monitor, StreamVecEnv, StreamNormalize) and SB3's PPO / SAC / DQN with their rl-zoo defaults on the same
+Monitor, StreamVecEnv, the time feature and reward scaling; observation normalization is the policy's first
+stage, so it counts as the agent's work) and SB3's PPO / SAC / DQN with their rl-zoo defaults on the same
 environments, then prints a table with the ratios fused/autograd and agent/floor and writes it as JSON.
 
     python benchmarks/throughput.py                      # default budgets (a few minutes)

@@ -261,24 +261,35 @@ class ObservationNormalizer(nn.Module):
         self.register_buffer("mean", torch.zeros(self.stats_shape, dtype=torch.float64))
         self.register_buffer("p", torch.zeros(self.stats_shape, dtype=torch.float64))
         self.register_buffer("count", torch.zeros(1, dtype=torch.int64))
-        self._views: tuple[tuple[int, ...], WelfordMeanVar] | None = None
+        self._views: tuple[Any, ...] | None = None
 
     def extra_repr(self) -> str:
         return f"shape={self.shape}, enabled={self.enabled}, time_feature={self.time_feature}, epsilon={self.epsilon}"
 
-    @property
-    def statistics(self) -> WelfordMeanVar:
-        """The statistics as a :class:`WelfordMeanVar` sharing the buffers' memory (CPU only)."""
-        key = (self.mean.data_ptr(), self.p.data_ptr(), self.count.data_ptr())
-        if self._views is None or self._views[0] != key:
+    def _storage(self) -> tuple[WelfordMeanVar, np.ndarray, np.ndarray, np.ndarray]:
+        """The statistics over the buffers' memory and their flat views (rebuilt if a buffer was replaced)."""
+        views = self._views
+        buffers = self._buffers
+        if (
+            views is None
+            or views[0] is not buffers["mean"]
+            or views[1] is not buffers["p"]
+            or views[2] is not buffers["count"]
+        ):
             if self.mean.device.type != "cpu":
                 raise ValueError(
                     "Stream learning updates the observation statistics on the CPU; the policy is on "
                     f"{self.mean.device}"
                 )
             stats = WelfordMeanVar(self.stats_shape, self.mean.numpy(), self.p.numpy(), self.count.numpy())
-            self._views = (key, stats)
-        return self._views[1]
+            views = (self.mean, self.p, self.count, stats, stats.mean.reshape(-1), stats.p.reshape(-1), stats._count)
+            self._views = views
+        return views[3], views[4], views[5], views[6]
+
+    @property
+    def statistics(self) -> WelfordMeanVar:
+        """The statistics as a :class:`WelfordMeanVar` sharing the buffers' memory (CPU only)."""
+        return self._storage()[0]
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """
@@ -309,8 +320,16 @@ class ObservationNormalizer(nn.Module):
         if self.time_feature:
             flat_out[self.n_stats :] = x[self.n_stats :]
             x = x[: self.n_stats]
-        if not self.statistics.normalize_one(x, flat_out, self.enabled, self.enabled, self.epsilon):
+        elif x.ndim != 1:
+            x = x.reshape(-1)
+        _, mean, p, count = self._storage()
+        enabled = self.enabled
+        # the kernel of WelfordMeanVar.normalize_one, called directly on the buffers (once per env step)
+        new_count = welford_kernel()(x, mean, p, int(count[0]), enabled, enabled, self.epsilon, flat_out)
+        if new_count < 0:
             check_finite(np.asarray(obs), where=where)
+            raise NonFiniteInputError(f"The {where} returned a non-finite observation: {obs!r}")
+        count[0] = new_count
         return out
 
 
@@ -442,20 +461,31 @@ class VecTimeFeature(VecEnvWrapper):
     def _append(self, obs: np.ndarray) -> np.ndarray:
         out = np.empty((obs.shape[0], obs.shape[1] + 1), dtype=self._dtype)
         out[:, :-1] = obs
-        out[:, -1] = self._elapsed / self.max_episode_steps - 0.5
+        if len(out) == 1:
+            out[0, -1] = int(self._elapsed[0]) / self.max_episode_steps - 0.5
+        else:
+            out[:, -1] = self._elapsed / self.max_episode_steps - 0.5
         return out
 
     def step_wait(self) -> VecEnvStepReturn:
-        obs, rewards, dones, infos = self.venv.step_wait()
-        self._elapsed += 1
-        for i in np.flatnonzero(dones):
-            terminal = infos[i].get("terminal_observation")
-            if terminal is not None:
-                infos[i]["terminal_observation"] = _with_time_feature(
-                    terminal, int(self._elapsed[i]), self.max_episode_steps, self._dtype
-                )
-            self._elapsed[i] = 0
-        return self._append(obs), rewards, dones, infos  # type: ignore[arg-type]
+        return self._process(*self.venv.step_wait())
+
+    def step(self, actions: np.ndarray) -> VecEnvStepReturn:
+        """``step_async`` + ``step_wait`` in one call (this wrapper needs nothing in between)."""
+        return self._process(*self.venv.step(actions))
+
+    def _process(self, obs: Any, rewards: np.ndarray, dones: np.ndarray, infos: list[dict]) -> VecEnvStepReturn:
+        elapsed = self._elapsed
+        elapsed += 1
+        for i in range(self.num_envs):
+            if dones[i]:
+                terminal = infos[i].get("terminal_observation")
+                if terminal is not None:
+                    infos[i]["terminal_observation"] = _with_time_feature(
+                        terminal, int(elapsed[i]), self.max_episode_steps, self._dtype
+                    )
+                elapsed[i] = 0
+        return self._append(obs), rewards, dones, infos
 
 
 class RewardScaler:
@@ -488,16 +518,18 @@ class RewardScaler:
 
     def scale(self, rewards: np.ndarray, dones: np.ndarray, training: bool) -> np.ndarray:
         """Advance the traces with this step's rewards (and update the statistics if ``training``); scale."""
-        if not all(math.isfinite(r) for r in rewards.tolist()):
+        values = rewards.tolist()
+        if not all(map(math.isfinite, values)):
             check_finite(np.zeros(1), rewards)
-        ret_rms, returns = self.ret_rms, self.returns
-        for i in range(len(rewards)):
-            u = 0.0 if dones[i] else self.gamma * float(returns[i])
-            u += float(rewards[i])
+        ret_rms, returns, gamma = self.ret_rms, self.returns, self.gamma
+        for i, reward in enumerate(values):
+            u = reward if dones[i] else gamma * float(returns[i]) + reward  # u ← γ(1−T)u + r
             returns[i] = u
             if training:
                 ret_rms.update_one(u)
-        return np.asarray(rewards / self.std, dtype=np.float32)
+        count = ret_rms.count
+        var = float(ret_rms.p) / (count - 1) if count >= 2 else 1.0
+        return np.asarray(rewards * (1.0 / math.sqrt(var + self.epsilon)), dtype=np.float32)
 
 
 class VecScaleReward(VecEnvWrapper):
@@ -524,6 +556,11 @@ class VecScaleReward(VecEnvWrapper):
 
     def step_wait(self) -> VecEnvStepReturn:
         obs, rewards, dones, infos = self.venv.step_wait()
+        return obs, self.scaler.scale(rewards, dones, self.training), dones, infos
+
+    def step(self, actions: np.ndarray) -> VecEnvStepReturn:
+        """``step_async`` + ``step_wait`` in one call (this wrapper needs nothing in between)."""
+        obs, rewards, dones, infos = self.venv.step(actions)
         return obs, self.scaler.scale(rewards, dones, self.training), dones, infos
 
     def unnormalize_reward(self, reward: np.ndarray) -> np.ndarray:

@@ -80,7 +80,7 @@ class RunCheckpoint(BaseCallback):
     Save a resumable checkpoint every ``save_freq`` environment steps into
     ``<run_dir>/checkpoints/step_<N>/``: ``model.zip`` (weights, optimizer state — the eligibility traces of
     the stream algorithms —, counters, the stream algorithms' normalization statistics),
-    ``vecnormalize.pkl`` (the env's ``VecNormalize`` / ``StreamNormalize``), ``replay_buffer.pkl``
+    ``vecnormalize.pkl`` (the env's ``VecNormalize``, SB3 baselines), ``replay_buffer.pkl``
     (off-policy baselines, optional) and ``state.json``. The folder is written under a temporary name
     and renamed when complete, then older checkpoints are deleted, so an interruption at any point
     leaves a complete checkpoint.

@@ -8,7 +8,7 @@ runs rl_zoo3's own scripts after :func:`install` has
   ``classic_sarsa``, ``ppo1``, ``sac1`` and ``dqn1`` in ``rl_zoo3.utils.ALGOS`` (in place, before the
   parsers are built, so ``--algo`` accepts them),
 - replaced the experiment manager of ``rl_zoo3.train`` by
-  :class:`~sb3_stream.zoo.manager.StreamExperimentManager` (repository configs, ``StreamNormalize``),
+  :class:`~sb3_stream.zoo.manager.StreamExperimentManager` (repository configs, the time feature),
 - made the stream-x network blocks reachable from ``policy_kwargs`` / ``-params`` strings,
 - added Optuna samplers for the new names (``-optimize``; :mod:`sb3_stream.zoo.hyperparams_opt`).
 
@@ -56,7 +56,7 @@ COMMANDS = ("train", "enjoy", "plot_train", "plot_from_file", "all_plots", "algo
 _USAGE = """usage: python -m sb3_stream.zoo {commands} [rl_zoo3 arguments]
 
   train       rl_zoo3 train (configs default to {config_dir})
-  enjoy       rl_zoo3 enjoy (loads vecnormalize.pkl / StreamNormalize statistics)
+  enjoy       rl_zoo3 enjoy (the stream models carry their statistics in the zip)
   plot_train  rl_zoo3 plot_train (monitor CSVs of a log folder)
   plot_from_file / all_plots   rl_zoo3's result plots
   algos       list the algorithm names this integration adds

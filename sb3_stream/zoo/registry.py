@@ -29,7 +29,7 @@ class AlgoEntry:
     :param target: ``"module:Class"`` of the algorithm class
     :param description: what the name stands for (shown by ``python -m sb3_stream.zoo algos``)
     :param stream: a stream-x algorithm (a :class:`~sb3_stream.common.base.StreamAlgorithm`); the zoo
-        builds :class:`~sb3_stream.common.normalize.StreamNormalize` for these
+        lets these own their normalization (no ``VecNormalize``; statistics in the model zip)
     """
 
     target: str
