@@ -33,7 +33,7 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import safe_mean
-from stable_baselines3.common.vec_env import VecEnv, unwrap_vec_normalize
+from stable_baselines3.common.vec_env import VecEnv, is_vecenv_wrapped, unwrap_vec_normalize
 from stable_baselines3.common.vec_env.patch_gym import _patch_env
 
 from sb3_stream.common.checks import check_keywords, check_policy_kwargs
@@ -274,7 +274,7 @@ class StreamAlgorithm(BaseAlgorithm):
                 stacklevel=3,
             )
         env = self._add_time_feature(env)
-        if self.scale_rewards:
+        if self.scale_rewards and not is_vecenv_wrapped(env, VecScaleReward):  # (not twice on a set_env)
             if self.reward_scaler is None:
                 self.reward_scaler = RewardScaler(self.gamma)
             env = VecScaleReward(env, self.reward_scaler)

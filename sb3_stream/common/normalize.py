@@ -413,7 +413,7 @@ class TimeFeature(gym.Wrapper):
             raise ValueError("TimeFeature needs a time limit: pass max_episode_steps or wrap with TimeLimit first")
         self.max_episode_steps = int(limit)
         self.observation_space = time_feature_space(env.observation_space)
-        self._dtype = self.observation_space.dtype
+        self._dtype: np.dtype = self.observation_space.dtype  # type: ignore[assignment]
         self._elapsed = 0
 
     def reset(self, **kwargs: Any) -> tuple[np.ndarray, dict[str, Any]]:
@@ -450,7 +450,7 @@ class VecTimeFeature(VecEnvWrapper):
             )
         super().__init__(venv, observation_space=time_feature_space(venv.observation_space))
         self.max_episode_steps = int(limit)
-        self._dtype = self.observation_space.dtype
+        self._dtype: np.dtype = self.observation_space.dtype  # type: ignore[assignment]
         self._elapsed = np.zeros(self.num_envs, dtype=np.int64)
 
     def reset(self) -> np.ndarray:  # type: ignore[override]
@@ -647,8 +647,8 @@ class StreamNormalize(VecNormalize):
         self._inner_observation_space = obs_space
         self.observation_space = self._outer_space(obs_space)
 
-    @property
-    def ret_rms(self) -> WelfordMeanVar:  # type: ignore[override]
+    @property  # type: ignore[override]  # a WelfordMeanVar where SB3 has a RunningMeanStd
+    def ret_rms(self) -> WelfordMeanVar:
         """Statistics of the return trace (SB3's name)."""
         return self.reward_scaler.ret_rms
 
