@@ -87,10 +87,18 @@ def test_kappa_replacement_follows_the_algorithm(key: str, fragment: str) -> Non
         ("StreamSARSA", {"features_extractor_class": FlattenExtractor, "features_extractor_kwargs": {}}),
         ("StreamAC", {"share_features_extractor": False, "normalize_images": False, "ortho_init": False}),
         ("StreamAC", {"sparsity": np.float32(0.5)}),
+        ("StreamQ", {"normalize_images": False}),
     ],
 )
 def test_accepted_policy_kwargs(algo: str, policy_kwargs: dict[str, Any] | None) -> None:
     check_policy_kwargs(algo, policy_kwargs)
+
+
+@pytest.mark.parametrize("key", ["share_features_extractor", "ortho_init"])
+def test_actor_critic_only_keys_are_rejected_for_single_network_policies(key: str) -> None:
+    # StreamQPolicy has neither argument: even the harmless False value would fail in the policy itself
+    with pytest.raises(ValueError, match=key):
+        check_policy_kwargs("StreamQ", {key: False})
 
 
 @pytest.mark.parametrize(

@@ -158,8 +158,8 @@ def _rejection(algo: str, key: str, value: Any) -> str | None:
     if key in _GAUSSIAN_ONLY:
         head = "StreamAC's softplus Gaussian head (its std is initialised by SparseInit)" if is_ac else algo
         return f"gSDE, log-std and squashing options are not supported by {head}; {_NO_REPLACEMENT}"
-    if key in _FIXED_POLICY_KWARGS and value == _FIXED_POLICY_KWARGS[key]:
-        return None
+    if key in _FIXED_POLICY_KWARGS and value == _FIXED_POLICY_KWARGS[key] and (is_ac or key == "normalize_images"):
+        return None  # the value used anyway (the single-network policies take only normalize_images)
     if key == "ortho_init":
         return f"initialisation is SparseInit / LeCun: use {algo}'s `sparse_init=True/False`"
     if key == "share_features_extractor":
