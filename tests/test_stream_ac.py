@@ -211,7 +211,7 @@ def test_sb3_callbacks_progress_bar_and_evaluation(tmp_path) -> None:
         "train/actor_scaled_fraction",
         "train/critic_step_scale",
         "train/entropy",
-        "time/steps_per_second",
+        "time/fps",
     ):
         assert tag in tags, tag
     mean, _ = evaluate_policy(model, eval_env, n_eval_episodes=2)
@@ -507,8 +507,8 @@ def test_fused_statistics_sums_equal_the_per_update_values(monkeypatch) -> None:
 
     monkeypatch.setattr(FusedACLearner, "update_and_act", spy)
     model = StreamAC("MlpPolicy", "Pendulum-v1", seed=0, backend="fused")
-    model.learn(150)
-    model.learn(100, reset_num_timesteps=False)  # the first learner's sums are kept when it is replaced
+    model.learn(150, log_interval=None)  # (no dump: the sums stay to be compared)
+    model.learn(100, reset_num_timesteps=False, log_interval=None)  # the first learner's sums are kept when it is replaced
     model._collect_learner_statistics()
     means = model._step_stats.means()
     r = np.array(reports)

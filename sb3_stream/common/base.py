@@ -14,11 +14,13 @@ from __future__ import annotations
 
 import inspect
 import io
+import json
 import math
 import pathlib
 import sys
 import time
 import warnings
+import zipfile
 from abc import abstractmethod
 from collections.abc import Iterable
 from typing import Any, ClassVar, TypeVar, cast
@@ -46,7 +48,12 @@ from sb3_stream.common.normalize import (
     time_limit_of,
 )
 from sb3_stream.common.optim import StreamOptimizer, get_stream_optimizer_class
-from sb3_stream.common.utils import DivergenceError, check_finite_parameters, configure_single_sample_torch
+from sb3_stream.common.utils import (
+    DivergenceError,
+    atomic_write,
+    check_finite_parameters,
+    configure_single_sample_torch,
+)
 from sb3_stream.common.vec_env import StreamVecEnv
 
 SelfStreamAlgorithm = TypeVar("SelfStreamAlgorithm", bound="StreamAlgorithm")
@@ -190,6 +197,13 @@ class StreamAlgorithm(BaseAlgorithm):
             raise ValueError(f"Invalid backend={backend!r}: expected one of {BACKENDS}")
         if time_feature not in (True, False, "auto"):
             raise ValueError(f"Invalid time_feature={time_feature!r}: expected True, False or 'auto'")
+        if env is not None:
+            from stable_baselines3.common.base_class import maybe_make_env
+
+            env = maybe_make_env(env, verbose)
+            if isinstance(getattr(env, "observation_space", None), spaces.Dict):
+                # (before SB3's own check, whose hint names a MultiInputPolicy this package does not have)
+                raise ValueError(self._box_only_message(env.observation_space))  # type: ignore[union-attr]
         super().__init__(
             policy=policy,
             env=env,
@@ -226,6 +240,9 @@ class StreamAlgorithm(BaseAlgorithm):
         self.learner: Any = None
         self.learner_backend: str | None = None
         self._step_stats = StepStatistics()
+        self._last_dump_timesteps = 0
+        #: the algorithm's class name (saved, so that loading with another class can say which one saved it)
+        self.algorithm_class = type(self).__name__
         #: True inside learn() while no callback runs between two steps: the weights then change only in
         #: ``_stream_update`` (lets an algorithm trust what it prepared for the next step without checks)
         self._steps_unobserved = False
@@ -253,10 +270,19 @@ class StreamAlgorithm(BaseAlgorithm):
                 f"{type(self).__name__} does not support the action space {self.action_space}: accepted are {accepted}"
             )
         if not isinstance(self.observation_space, spaces.Box):
+            raise ValueError(self._box_only_message(self.observation_space))
+        if isinstance(self.action_space, spaces.Box) and len(self.action_space.shape) != 1:
             raise ValueError(
-                f"{type(self).__name__} supports Box observation spaces only, not {self.observation_space}. "
-                "Flatten Dict observations (gymnasium.wrappers.FlattenObservation) or one-hot encode Discrete ones."
+                f"{type(self).__name__} supports 1-D Box action spaces, not shape {self.action_space.shape}: flatten "
+                "the actions (gymnasium.wrappers.FlattenObservation has no action twin: reshape them in a wrapper)"
             )
+
+    def _box_only_message(self, space: spaces.Space) -> str:
+        return (
+            f"{type(self).__name__} supports Box observation spaces only, not {space}. Flatten Dict observations "
+            "(gymnasium.wrappers.FlattenObservation; sb3_stream.envs.make_env does it for dm_control) or one-hot "
+            "encode Discrete ones."
+        )
 
     def _wrap_stream_env(self) -> None:
         """
@@ -337,6 +363,21 @@ class StreamAlgorithm(BaseAlgorithm):
         super().set_env(self.env, force_reset=force_reset)
 
     # ------------------------------------------------------------------ model
+    @staticmethod
+    def _saved_algorithm_class(path: str | pathlib.Path | io.BufferedIOBase) -> str | None:
+        """The name of the algorithm class that saved the zip at ``path`` (``None``: unknown or not a file path)."""
+        if not isinstance(path, (str, pathlib.Path)):
+            return None
+        for candidate in (pathlib.Path(path), pathlib.Path(f"{path}.zip")):
+            if candidate.is_file():
+                try:
+                    with zipfile.ZipFile(candidate) as archive:
+                        saved = json.loads(archive.read("data")).get("algorithm_class")
+                except (OSError, KeyError, ValueError, zipfile.BadZipFile):
+                    return None  # SB3's load reports what is wrong with the file
+                return saved if isinstance(saved, str) else None
+        return None
+
     @abstractmethod
     def _setup_model(self) -> None:
         """Build the policy and its stream optimizer from the attributes (also called by ``load``)."""
@@ -459,6 +500,8 @@ class StreamAlgorithm(BaseAlgorithm):
         """
         if self.env is None:
             raise ValueError("This model has no environment: pass one to load() or call set_env() before learn()")
+        if log_interval is not None and (isinstance(log_interval, bool) or not int(log_interval) >= 1):
+            raise ValueError(f"Invalid log_interval={log_interval!r}: expected a number of episodes >= 1, or None")
         configure_single_sample_torch(self.num_threads)
         env_was_reset = reset_num_timesteps or self._last_obs is None
         total_timesteps, callback = self._setup_learn(
@@ -521,6 +564,8 @@ class StreamAlgorithm(BaseAlgorithm):
                     self.dump_logs()
         finally:
             self._steps_unobserved = False
+        if log_interval is not None and self.num_timesteps > self._last_dump_timesteps:
+            self.dump_logs()  # the steps since the last episode-end dump (a short run still logs its scalars)
         callback.on_rollout_end()
         callback.on_training_end()
         return self
@@ -541,7 +586,6 @@ class StreamAlgorithm(BaseAlgorithm):
             self.logger.record("rollout/ep_rew_mean", safe_mean([ep_info["r"] for ep_info in self.ep_info_buffer]))
             self.logger.record("rollout/ep_len_mean", safe_mean([ep_info["l"] for ep_info in self.ep_info_buffer]))
         self.logger.record("time/fps", fps)
-        self.logger.record("time/steps_per_second", fps)
         self.logger.record("time/time_elapsed", int(time_elapsed), exclude="tensorboard")
         self.logger.record("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
         self.logger.record("train/learning_rate", self.lr_schedule(self._current_progress_remaining))
@@ -549,6 +593,7 @@ class StreamAlgorithm(BaseAlgorithm):
         self._record_step_statistics()
         check_finite_parameters(self.policy)
         self.logger.dump(step=self.num_timesteps)
+        self._last_dump_timesteps = self.num_timesteps
 
     # ------------------------------------------------------------------ save / load
     def save(
@@ -559,10 +604,18 @@ class StreamAlgorithm(BaseAlgorithm):
     ) -> None:
         """
         Save the model (weights and observation statistics, traces, optimizer state, counters, exploration
-        RNG, reward scaling statistics) to a zip file. Refuses to save diverged (non-finite) weights.
+        RNG, reward scaling statistics) to a zip file. Refuses to save diverged (non-finite) weights. A file
+        path is written atomically (a temporary file renamed into place): a crash or a kill during ``save``
+        leaves the previous file intact, and a reader never sees half a file.
         """
         check_finite_parameters(self.policy)
-        super().save(path, exclude=exclude, include=include)
+        if not isinstance(path, (str, pathlib.Path)):
+            super().save(path, exclude=exclude, include=include)
+            return
+        final = pathlib.Path(path)
+        if final.suffix == "":
+            final = final.with_suffix(".zip")  # as SB3 names it
+        atomic_write(final, lambda tmp: BaseAlgorithm.save(self, tmp, exclude=exclude, include=include))
 
     @classmethod
     def load(  # type: ignore[override]
@@ -579,6 +632,9 @@ class StreamAlgorithm(BaseAlgorithm):
         Load a model saved with :meth:`save`. The policy carries its observation statistics, so ``predict``
         works without an env; an ``env`` is wrapped like at construction (so training continues exactly).
         """
+        saved = cls._saved_algorithm_class(path)
+        if saved is not None and saved != cls.__name__ and not any(c.__name__ == saved for c in cls.__mro__):
+            raise ValueError(f"{path} holds a {saved} model, not a {cls.__name__} one: load it with {saved}.load(...)")
         if custom_objects is not None and custom_objects.get("learning_rate") == 0.0:
             # rl-zoo's enjoy passes a zero step size to disable training; stream optimizers require α > 0
             # and prediction never uses it, so keep the saved step size
@@ -588,6 +644,8 @@ class StreamAlgorithm(BaseAlgorithm):
         )
         if env is not None:
             model.set_env(env, force_reset=force_reset)
+            if model.seed is not None:
+                model.set_random_seed(model.seed)  # seeds the new env too, as SB3's load does
         return model
 
 

@@ -44,9 +44,15 @@ def check_finite(obs: np.ndarray, rewards: np.ndarray | None = None, where: str 
             "fix the environment or wrap it so that observations are finite."
         )
     if rewards is not None and not np.isfinite(rewards).all():
+        overflow = ""
+        if rewards.dtype == np.float32 and np.isinf(rewards).any():
+            overflow = (
+                " An infinite float32 reward may be a finite one that overflowed: the VecEnv stores rewards as float32 "
+                "(largest 3.4e38)."
+            )
         raise NonFiniteInputError(
-            f"The {where} returned a non-finite reward (NaN or Inf): {rewards!r}. Stream learning cannot use it; "
-            "fix the environment or wrap it so that rewards are finite."
+            f"The {where} returned a non-finite reward (NaN or Inf): {rewards!r}.{overflow} Stream learning cannot use "
+            "it; fix the environment or wrap it so that rewards are finite."
         )
 
 

@@ -1,8 +1,12 @@
-"""Small shared helpers: threading set-up for single-sample learning and error types."""
+"""Small shared helpers: threading set-up for single-sample learning, error types, atomic file writes."""
 
 from __future__ import annotations
 
+import contextlib
 import os
+import uuid
+from collections.abc import Callable
+from pathlib import Path
 
 import torch
 
@@ -42,3 +46,37 @@ def check_finite_parameters(module: torch.nn.Module, what: str = "policy") -> No
                 f"The {what} parameter {name!r} holds NaN or Inf values: training diverged. "
                 "The model is not saved in this state; lower the step size or check the inputs."
             )
+
+
+def atomic_write(path: str | os.PathLike[str], write: Callable[[Path], object]) -> Path:
+    """
+    Write a file so that a reader (or a crash) never sees half of it: ``write`` fills a temporary file in
+    the same folder (its name keeps ``path``'s suffix), which is flushed to disk and renamed over ``path``
+    (``os.replace``, atomic on POSIX and Windows). On an error the temporary file is removed and ``path`` is
+    untouched.
+
+    :param path: the file to (re)place
+    :param write: called with the temporary path; it must create that file
+    :return: ``path``
+    """
+    final = Path(path)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = final.with_name(f".{final.stem}.{uuid.uuid4().hex[:12]}.tmp{final.suffix}")
+    try:
+        write(tmp)
+        fd = os.open(tmp, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(tmp, final)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    return final
+
+
+def atomic_write_text(path: str | os.PathLike[str], text: str) -> Path:
+    """:func:`atomic_write` of a text file (UTF-8)."""
+    return atomic_write(path, lambda tmp: tmp.write_text(text, encoding="utf-8"))

@@ -11,6 +11,8 @@ from typing import Any
 
 from stable_baselines3.common.callbacks import BaseCallback
 
+from sb3_stream.common.utils import atomic_write_text
+
 EPISODES_FILE = "episodes.csv"
 EPISODES_HEADER = "timesteps,r,l,t\n"
 CHECKPOINT_DIR = "checkpoints"
@@ -72,7 +74,7 @@ def truncate_rows(path: Path, n_rows: int, n_header: int) -> None:
     if not path.exists():
         return
     lines = path.read_text().splitlines(keepends=True)
-    path.write_text("".join(lines[: n_header + n_rows]))
+    atomic_write_text(path, "".join(lines[: n_header + n_rows]))
 
 
 class RunCheckpoint(BaseCallback):

@@ -323,14 +323,15 @@ def plot_curves(runs: Sequence[RunResult], out: Path, points: int = 100) -> list
                 labels.append(label)
     grid_fig.suptitle(f"Learning curves (mean, shaded {int(CONFIDENCE * 100)}% t-interval over seeds)")
     grid_fig.tight_layout()
-    grid_fig.legend(
-        handles,
-        [lab.rsplit(" (n=", 1)[0] for lab in labels],
-        loc="upper center",
-        bbox_to_anchor=(0.5, 0.0),
-        ncol=min(len(labels), 6),
-        frameon=False,
-    )
+    if handles:  # (none when every run failed before its first episode)
+        grid_fig.legend(
+            handles,
+            [lab.rsplit(" (n=", 1)[0] for lab in labels],
+            loc="upper center",
+            bbox_to_anchor=(0.5, 0.0),
+            ncol=min(len(labels), 6),
+            frameon=False,
+        )
     written += _save(grid_fig, out, "curves")
     plt.close(grid_fig)
     return written

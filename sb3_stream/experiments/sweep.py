@@ -62,6 +62,8 @@ from typing import Any
 
 import yaml
 
+from sb3_stream.common.utils import atomic_write_text
+
 DONE_FILE = "DONE"
 ERROR_FILE = "error.txt"
 SPEC_FILE = "spec.json"
@@ -174,6 +176,23 @@ def _seeds(entry: dict[str, Any], default: list[int]) -> list[int]:
     return default
 
 
+def _check_algo(config: str, algo: str) -> None:
+    """Fail before anything runs when a config names an algorithm the zoo does not know (or has no YAML for)."""
+    from sb3_stream.common.checks import suggest_keyword
+    from sb3_stream.zoo import install
+
+    install()
+    from rl_zoo3.utils import ALGOS
+
+    if algo not in ALGOS:
+        hint = suggest_keyword(algo, ALGOS)
+        did_you_mean = f"did you mean {hint!r}? " if hint else ""
+        raise ValueError(
+            f"config {config!r}: unknown algo {algo!r} ({did_you_mean}known: {', '.join(sorted(ALGOS))}); set "
+            "'algo:' to one of them when the config name is not an algorithm name"
+        )
+
+
 def expand_grid(grid: dict[str, Any], base_dir: str | Path = ".") -> list[RunSpec]:
     """
     The runs of a grid (see the module docstring for the format).
@@ -222,6 +241,8 @@ def expand_grid(grid: dict[str, Any], base_dir: str | Path = ".") -> list[RunSpe
         conf_file = entry.get("conf_file")
         if conf_file is not None:
             conf_file = str((Path(base_dir) / conf_file).resolve())
+            if not Path(conf_file).is_file():
+                raise ValueError(f"config {name!r}: conf_file {conf_file} does not exist")
         for env_id in envs:
             for seed in _seeds(entry, default_seeds):
                 runs.append(
@@ -385,7 +406,7 @@ def _train(spec: RunSpec, run_dir: Path, command: str) -> dict[str, Any]:
     results = manager.setup_experiment()
     assert results is not None
     model, _ = results
-    (run_dir / "command.txt").write_text(command)
+    atomic_write_text(run_dir / "command.txt", command)
     recorder = EpisodeRecorder(episodes, time_offset=time_offset)
     callbacks = [*manager.callbacks, *_make_callbacks(run_dir, spec, recorder)]
     total = int(manager.n_timesteps)
@@ -438,18 +459,18 @@ def execute_run(spec_data: dict[str, Any], results: str, command: str = "") -> d
                         "remove the folder or use another --results folder"
                     )
             (run_dir / ERROR_FILE).unlink(missing_ok=True)
-            spec_file.write_text(json.dumps(spec.to_dict(), indent=2))
+            atomic_write_text(spec_file, json.dumps(spec.to_dict(), indent=2))
             info = _train(spec, run_dir, command)
             outcome.update(status="done", **info)
         except Exception as error:
             trace = traceback.format_exc()
             print(trace)
-            (run_dir / ERROR_FILE).write_text(trace)
+            atomic_write_text(run_dir / ERROR_FILE, trace)
             diverged = is_divergence(error)
             outcome.update(status="diverged" if diverged else "failed", error=f"{type(error).__name__}: {error}")
         if outcome["status"] != "failed":
             outcome["wall_time"] = round(time.time() - start, 3)
-            (run_dir / DONE_FILE).write_text(json.dumps(outcome, indent=2))
+            atomic_write_text(run_dir / DONE_FILE, json.dumps(outcome, indent=2))
     return outcome
 
 
@@ -499,8 +520,10 @@ def run_sweep(
     """
     Run the runs that are not finished yet as Ray tasks (one CPU each) and wait for all of them.
 
-    Uses the running Ray session if there is one (and leaves it running); otherwise starts a local one
-    (``num_cpus`` CPUs, default all) or connects to ``address``, and shuts it down at the end.
+    Uses this process's Ray session if there is one (and leaves it running); otherwise starts a private
+    local instance (``num_cpus`` CPUs, default all; it never joins another Ray cluster running on the
+    machine) or connects to ``address``, and shuts it down at the end. Every config's algorithm is checked
+    before Ray starts.
 
     :param runs: the runs (:func:`load_grid`)
     :param results: the results folder
@@ -514,6 +537,8 @@ def run_sweep(
     :return: the summary (skipped runs are listed with their earlier status counted)
     """
     emit = log or (lambda line: print(line, flush=True))
+    for config, algo in sorted({(run.config, run.algo) for run in runs}):
+        _check_algo(config, algo)  # here, not inside a Ray worker
     results = Path(results)
     results.mkdir(parents=True, exist_ok=True)
     todo, skipped = _plan(runs, results, retry_failed)
@@ -536,6 +561,8 @@ def run_sweep(
             "runtime_env": {"env_vars": dict(THREAD_ENV)},
         }
         if address is None:
+            # a private local instance, never a cluster that happens to run on this machine (RAY_ADDRESS, ...)
+            init_kwargs["address"] = "local"
             init_kwargs["num_cpus"] = num_cpus
         else:
             init_kwargs["address"] = address
@@ -571,7 +598,7 @@ def run_sweep(
                     message = f"{type(error).__name__}: {error}"
                     run_dir = run.run_dir(results)
                     run_dir.mkdir(parents=True, exist_ok=True)
-                    (run_dir / ERROR_FILE).write_text(message)
+                    atomic_write_text(run_dir / ERROR_FILE, message)
                     outcome = {"key": run.key, "status": "failed", "error": message}
                 status = outcome["status"]
                 counts[status] += 1

@@ -48,6 +48,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 from sb3_stream.common.base import StreamAlgorithm, is_finite
 from sb3_stream.common.learner import ValueLearner
 from sb3_stream.common.learners import make_value_learner
+from sb3_stream.common.normalize import NonFiniteInputError
 from sb3_stream.stream_td.policies import CnnValuePolicy, MlpPolicy, StreamValuePolicy
 
 SelfStreamTD = TypeVar("SelfStreamTD", bound="StreamTD")
@@ -110,6 +111,11 @@ class CumulantWrapper(VecEnvWrapper):
                 cumulants[i] = float(self.cumulant(next_obs, float(rewards[i]), infos[i]))
             else:
                 cumulants[i] = float(np.ravel(next_obs)[self.cumulant])
+            if not np.isfinite(cumulants[i]):
+                raise NonFiniteInputError(
+                    f"The cumulant {self.cumulant!r} gave {float(cumulants[i])} (not finite) for the next observation "
+                    f"{next_obs!r}: a cumulant must be a finite number (it may overflow float32 above 3.4e38)"
+                )
         return obs, cumulants, dones, infos
 
 

@@ -107,6 +107,32 @@ def _option_values(argv: Sequence[str], flags: Sequence[str]) -> list[str]:
     return values
 
 
+#: rl_zoo3 options whose ``key:value`` items it ``eval``-uates (its ``StoreDict``)
+KEY_VALUE_OPTIONS = ("-params", "--hyperparams", "--env-kwargs", "--eval-env-kwargs")
+
+
+def _unparsable_key_values(argv: Sequence[str]) -> str | None:
+    """
+    The first ``key:value`` item of a ``-params``-like option that rl_zoo3 could not evaluate, described (it would
+    fail with a bare ``eval`` traceback), or ``None``.
+    """
+    import rl_zoo3.utils
+
+    namespace = dict(vars(rl_zoo3.utils))  # StoreDict evaluates in its own module's namespace
+    for item in _option_values(argv, KEY_VALUE_OPTIONS):
+        key, sep, value = item.partition(":")
+        if not sep:
+            return f"-params item {item!r} is not key:value"
+        try:
+            eval(value, namespace)  # what rl_zoo3's StoreDict does with it
+        except Exception as error:
+            return (
+                f"-params {key}: the value {value!r} is not a Python literal ({type(error).__name__}: {error}); "
+                f"strings need inner quotes, e.g. {key}:\"'text'\""
+            )
+    return None
+
+
 @contextlib.contextmanager
 def _argv(program: str, args: Sequence[str]) -> Iterator[None]:
     saved = sys.argv
@@ -148,6 +174,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     for env_id in _option_values(rest, ("--env", "-e")):
         ensure_env_registered(env_id)
+    problem = _unparsable_key_values(rest)
+    if problem:
+        print(f"error: {problem}", file=sys.stderr)
+        return 2
 
     import rl_zoo3.plots
     from rl_zoo3.enjoy import enjoy
