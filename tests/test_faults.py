@@ -116,10 +116,10 @@ class ScriptedRewards(gym.Env):
 
 
 def test_overflowing_rewards_and_nan_cumulants_are_named() -> None:
-    with pytest.raises(NonFiniteInputError, match="overflowed.*float32"):
+    with pytest.raises(NonFiniteInputError, match=r"overflowed.*float32"):
         StreamQ("MlpPolicy", ScriptedRewards(1e39)).learn(10)
     td = StreamTD("MlpPolicy", ScriptedRewards(0.0), cumulant=lambda obs, reward, info: float("nan"))
-    with pytest.raises(NonFiniteInputError, match="The cumulant .* gave nan"):
+    with pytest.raises(NonFiniteInputError, match=r"The cumulant .* gave nan"):
         td.learn(10)
 
 

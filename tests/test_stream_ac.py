@@ -508,7 +508,7 @@ def test_fused_statistics_sums_equal_the_per_update_values(monkeypatch) -> None:
     monkeypatch.setattr(FusedACLearner, "update_and_act", spy)
     model = StreamAC("MlpPolicy", "Pendulum-v1", seed=0, backend="fused")
     model.learn(150, log_interval=None)  # (no dump: the sums stay to be compared)
-    model.learn(100, reset_num_timesteps=False, log_interval=None)  # the first learner's sums are kept when it is replaced
+    model.learn(100, reset_num_timesteps=False, log_interval=None)  # the first learner's sums survive its replacement
     model._collect_learner_statistics()
     means = model._step_stats.means()
     r = np.array(reports)
