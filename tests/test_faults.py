@@ -185,3 +185,136 @@ def test_the_local_sweep_never_joins_another_ray_cluster(tmp_path: Path, monkeyp
     summary = run_sweep(runs, tmp_path / "results", num_cpus=1, log=lambda line: None, poll_seconds=0.5)
     assert summary.ok and summary.done == ["stream_q/CartPole-v1/seed_0"]
     assert os.environ["RAY_ADDRESS"] == "127.0.0.1:9"
+
+
+# ---------------------------------------------------------------------------------------------- sweep runs
+RUN_GRID: dict[str, Any] = {
+    "n_timesteps": 600,
+    "envs": ["CartPole-v1"],
+    "checkpoint_freq": 200,
+    "log_freq": 200,
+    "configs": {"stream_q": {"hyperparams": {"backend": "autograd"}}},
+}
+
+
+def _one_run(grid: dict[str, Any] | None = None) -> Any:
+    from sb3_stream.experiments.sweep import expand_grid
+
+    (run,) = expand_grid(grid or RUN_GRID)
+    return run
+
+
+def _check_consistent(run_dir: Path, budget: int) -> dict[str, Any]:
+    """A finished run folder that mixes nothing: DONE agrees with episodes.csv, steps only go forward."""
+    import json
+
+    from sb3_stream.experiments.callbacks import EPISODES_FILE
+    from sb3_stream.experiments.sweep import DONE_FILE
+
+    done = json.loads((run_dir / DONE_FILE).read_text())
+    assert done["status"] == "done" and done["timesteps"] == budget
+    rows = np.loadtxt(run_dir / EPISODES_FILE, delimiter=",", skiprows=1, ndmin=2)
+    assert len(rows) == done["episodes"]
+    assert np.all(np.diff(rows[:, 0]) > 0) and rows[-1, 0] <= budget
+    assert len(list((run_dir / "tb").glob("*/events.out.tfevents.*"))) >= 1
+    return done
+
+
+def test_a_changed_grid_never_keeps_stale_results(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from sb3_stream.experiments.sweep import SpecMismatchError, _plan, execute_run, main, run_status
+
+    run = _one_run()
+    assert execute_run(run.to_dict(), str(tmp_path))["status"] == "done"
+    changed = _one_run({**RUN_GRID, "configs": {"stream_q": {"hyperparams": {"backend": "autograd", "lamda": 0.5}}}})
+    with pytest.raises(SpecMismatchError, match=r"stream_q/CartPole-v1/seed_0: hyperparams"):
+        _plan([changed], tmp_path, retry_failed=False)
+    grid_file = tmp_path / "grid.yml"
+    import yaml
+
+    grid_file.write_text(yaml.safe_dump({**RUN_GRID, "configs": {"stream_q": {"hyperparams": {"lamda": 0.5}}}}))
+    assert main(["--grid", str(grid_file), "--results", str(tmp_path), "--dry-run"]) == 0
+    assert capsys.readouterr().out.startswith("changed")
+    assert main(["--grid", str(grid_file), "--results", str(tmp_path)]) == 2
+    assert "--rerun-changed" in capsys.readouterr().err
+    # with --rerun-changed the old folder is set aside (kept) and the run is to be run again
+    todo, skipped = _plan([changed], tmp_path, retry_failed=False, rerun_changed=True)
+    assert [r.key for r in todo] == [changed.key] and not skipped
+    aside = list((tmp_path / "stream_q" / "CartPole-v1").glob("seed_0.stale-*"))
+    assert len(aside) == 1 and run_status(aside[0]) == "done" and run_status(changed.run_dir(tmp_path)) == "new"
+
+
+def test_two_sweeps_never_run_one_run_twice(tmp_path: Path) -> None:
+    """Two processes start the same run at once: one runs it, the other reports it busy."""
+    import json
+
+    run = _one_run()
+    script = textwrap.dedent(
+        f"""
+        import json, sys
+        from sb3_stream.experiments.sweep import RunSpec, execute_run
+        spec = json.loads(sys.argv[1])
+        print(json.dumps(execute_run(spec, {str(tmp_path)!r})))
+        """
+    )
+    processes = [
+        subprocess.Popen([sys.executable, "-c", script, json.dumps(run.to_dict())], stdout=subprocess.PIPE, cwd=REPO)
+        for _ in range(2)
+    ]
+    outcomes = sorted(json.loads(p.communicate()[0].decode().strip().splitlines()[-1])["status"] for p in processes)
+    assert outcomes in (["busy", "done"], ["done", "skipped"])  # (the second may start after the first ended)
+    _check_consistent(run.run_dir(tmp_path), 600)
+
+
+def test_a_damaged_checkpoint_is_set_aside_and_the_run_resumes_from_the_previous_one(tmp_path: Path) -> None:
+    from sb3_stream.experiments.callbacks import latest_checkpoint
+    from sb3_stream.experiments.sweep import DONE_FILE, MODEL_FILE, STDOUT_FILE, execute_run
+
+    run = _one_run()
+    run_dir = run.run_dir(tmp_path)
+    assert execute_run(run.to_dict(), str(tmp_path))["status"] == "done"
+    checkpoints = sorted(p.name for p in (run_dir / "checkpoints").iterdir())
+    assert checkpoints == ["step_400", "step_600"]  # the two newest are kept
+    for n_damaged, damage in enumerate(("zip", "state"), start=1):
+        # an interrupted run whose newest checkpoint got damaged
+        (run_dir / DONE_FILE).unlink()
+        (run_dir / MODEL_FILE).unlink()
+        newest = latest_checkpoint(run_dir)
+        assert newest is not None
+        if damage == "zip":
+            data = (newest[0] / "model.zip").read_bytes()
+            (newest[0] / "model.zip").write_bytes(data[: len(data) // 2])
+        else:
+            text = (newest[0] / "state.json").read_text()
+            (newest[0] / "state.json").write_text(text[: len(text) // 2])
+        outcome = execute_run(run.to_dict(), str(tmp_path))
+        assert outcome["status"] == "done", outcome
+        log = (run_dir / STDOUT_FILE).read_text()
+        assert f"Checkpoint {newest[0]} does not load" in log and "set aside" in log
+        assert len(list((run_dir / "checkpoints").glob(f"corrupt-{newest[0].name}-*"))) == n_damaged
+        _check_consistent(run_dir, 600)
+
+
+@pytest.mark.slow
+def test_killed_runs_lose_and_mix_nothing(tmp_path: Path) -> None:
+    """SIGKILL a run at random points (four times), then let it finish: one consistent result."""
+    import json
+
+    run = _one_run({**RUN_GRID, "n_timesteps": 12_000, "checkpoint_freq": 1000})
+    script = textwrap.dedent(
+        f"""
+        import json, sys
+        from sb3_stream.experiments.sweep import execute_run
+        print("start", flush=True)
+        print(json.dumps(execute_run(json.loads(sys.argv[1]), {str(tmp_path)!r})), flush=True)
+        """
+    )
+    rng = np.random.default_rng(1)
+    for _ in range(4):
+        process = subprocess.Popen([sys.executable, "-c", script, json.dumps(run.to_dict())], stdout=subprocess.PIPE)
+        assert process.stdout is not None and process.stdout.readline().strip() == b"start"
+        time.sleep(float(rng.uniform(1.0, 4.0)))  # from start-up to mid-training (a few seconds in all)
+        process.send_signal(signal.SIGKILL)
+        process.wait()
+    process = subprocess.Popen([sys.executable, "-c", script, json.dumps(run.to_dict())], stdout=subprocess.PIPE)
+    assert json.loads(process.communicate()[0].decode().splitlines()[-1])["status"] == "done"
+    _check_consistent(run.run_dir(tmp_path), 12_000)

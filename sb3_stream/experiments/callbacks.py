@@ -6,6 +6,7 @@ import json
 import os
 import shutil
 import time
+import uuid
 from pathlib import Path
 from typing import Any
 
@@ -84,18 +85,25 @@ class RunCheckpoint(BaseCallback):
     the stream algorithms —, counters, the stream algorithms' normalization statistics),
     ``vecnormalize.pkl`` (the env's ``VecNormalize``, SB3 baselines), ``replay_buffer.pkl``
     (off-policy baselines, optional) and ``state.json``. The folder is written under a temporary name
-    and renamed when complete, then older checkpoints are deleted, so an interruption at any point
-    leaves a complete checkpoint.
+    and renamed when complete, then all but the ``keep`` newest checkpoints are deleted, so an interruption
+    at any point leaves a complete checkpoint, and a checkpoint damaged later (a disk error, a truncated
+    copy) still has an older one to fall back on (:func:`latest_checkpoint`).
 
     :param run_dir: the run's folder
     :param save_freq: steps between checkpoints
     :param recorder: the run's :class:`EpisodeRecorder` (its row count is saved so a resume can drop
         the episodes logged after the checkpoint)
     :param save_replay_buffer: also save the replay buffer of off-policy algorithms
+    :param keep: number of checkpoints kept
     """
 
     def __init__(
-        self, run_dir: str | Path, save_freq: int, recorder: EpisodeRecorder, save_replay_buffer: bool = True
+        self,
+        run_dir: str | Path,
+        save_freq: int,
+        recorder: EpisodeRecorder,
+        save_replay_buffer: bool = True,
+        keep: int = 2,
     ) -> None:
         super().__init__()
         if save_freq < 1:
@@ -104,6 +112,7 @@ class RunCheckpoint(BaseCallback):
         self.save_freq = save_freq
         self.recorder = recorder
         self.save_replay_buffer = save_replay_buffer
+        self.keep = max(int(keep), 1)
         self._next = 0
 
     def _on_training_start(self) -> None:
@@ -132,20 +141,72 @@ class RunCheckpoint(BaseCallback):
         (tmp / CHECKPOINT_STATE).write_text(json.dumps(state))
         shutil.rmtree(final, ignore_errors=True)
         os.replace(tmp, final)
-        for old in self.root.glob("step_*"):
-            if old != final:
-                shutil.rmtree(old, ignore_errors=True)
+        for old in sorted(self.root.glob("step_*"), key=_checkpoint_step, reverse=True)[self.keep :]:
+            shutil.rmtree(old, ignore_errors=True)
         return final
 
 
-def latest_checkpoint(run_dir: str | Path) -> tuple[Path, dict[str, Any]] | None:
-    """The newest complete checkpoint folder of a run and its ``state.json`` (None if there is none)."""
-    best: tuple[Path, dict[str, Any]] | None = None
-    for folder in (Path(run_dir) / CHECKPOINT_DIR).glob("step_*"):
-        state_file = folder / CHECKPOINT_STATE
-        if not (state_file.is_file() and (folder / "model.zip").is_file()):
+def _checkpoint_step(folder: Path) -> int:
+    """N of a ``step_<N>`` folder (−1 for a name that is not one)."""
+    suffix = folder.name.removeprefix("step_")
+    return int(suffix) if suffix.isdigit() else -1
+
+
+#: pickles larger than this are only checked for being non-empty (a full replay buffer can be gigabytes)
+_FULL_CHECK_BYTES = 256 * 2**20
+
+
+def checkpoint_problem(folder: str | Path) -> str | None:
+    """
+    What keeps the checkpoint in ``folder`` from loading, or ``None`` when it is whole: ``state.json`` must
+    parse, ``model.zip`` must be an intact zip archive (every member's CRC) with SB3's ``data``, and the
+    pickles must unpickle.
+    """
+    import pickle
+    import zipfile
+
+    folder = Path(folder)
+    try:
+        state = json.loads((folder / CHECKPOINT_STATE).read_text())
+        int(state["timesteps"]), int(state["episodes"])
+    except (OSError, ValueError, KeyError, TypeError) as error:
+        return f"{folder / CHECKPOINT_STATE}: {type(error).__name__}: {error}"
+    try:
+        with zipfile.ZipFile(folder / "model.zip") as archive:
+            broken = archive.testzip()
+            if broken is not None:
+                return f"{folder / 'model.zip'}: member {broken!r} is damaged"
+            if "data" not in archive.namelist():
+                return f"{folder / 'model.zip'}: not a model saved by save() (no 'data')"
+    except (OSError, zipfile.BadZipFile, EOFError) as error:
+        return f"{folder / 'model.zip'}: {type(error).__name__}: {error}"
+    for name in ("vecnormalize.pkl", "replay_buffer.pkl"):
+        path = folder / name
+        if not path.is_file():
             continue
-        state = json.loads(state_file.read_text())
-        if best is None or state["timesteps"] > best[1]["timesteps"]:
-            best = (folder, state)
-    return best
+        try:
+            size = path.stat().st_size
+            if size == 0:
+                return f"{path}: empty file"
+            if size <= _FULL_CHECK_BYTES:
+                with path.open("rb") as handle:
+                    pickle.load(handle)
+        except Exception as error:  # anything unpickling can raise on a damaged file
+            return f"{path}: {type(error).__name__}: {error}"
+    return None
+
+
+def latest_checkpoint(run_dir: str | Path) -> tuple[Path, dict[str, Any]] | None:
+    """
+    The newest checkpoint of a run that loads, and its ``state.json`` (None if there is none). A damaged one
+    (:func:`checkpoint_problem`) is reported with its path and set aside (renamed ``corrupt-step_<N>-<time>``,
+    kept for inspection), and the next older one is tried.
+    """
+    for folder in sorted((Path(run_dir) / CHECKPOINT_DIR).glob("step_*"), key=_checkpoint_step, reverse=True):
+        problem = checkpoint_problem(folder)
+        if problem is None:
+            return folder, json.loads((folder / CHECKPOINT_STATE).read_text())
+        aside = folder.with_name(f"corrupt-{folder.name}-{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:6]}")
+        os.replace(folder, aside)
+        print(f"Checkpoint {folder} does not load ({problem}); set aside as {aside}")
+    return None

@@ -68,6 +68,7 @@ DONE_FILE = "DONE"
 ERROR_FILE = "error.txt"
 SPEC_FILE = "spec.json"
 STDOUT_FILE = "stdout.log"
+LOCK_FILE = ".lock"
 MODEL_FILE = "model.zip"
 VECNORMALIZE_FILE = "vecnormalize.pkl"
 
@@ -434,17 +435,38 @@ def _train(spec: RunSpec, run_dir: Path, command: str) -> dict[str, Any]:
 def execute_run(spec_data: dict[str, Any], results: str, command: str = "") -> dict[str, Any]:
     """
     Run one sweep run to its end (the body of a Ray task; also callable directly). Never raises for
-    errors of the run itself: they are written to ``error.txt`` and returned.
+    errors of the run itself: they are written to ``error.txt`` and returned. The run's folder is locked
+    (``.lock``, an OS file lock) while it runs: a second sweep on the same results folder, on this machine or
+    another one sharing the folder, gets the status ``"busy"`` instead of running it twice.
 
     :param spec_data: :meth:`RunSpec.to_dict`
     :param results: the results folder
     :param command: the sweep command line (saved as ``command.txt``)
-    :return: ``{"key", "status" ("done" / "diverged" / "failed"), "error", ...}``
+    :return: ``{"key", "status" ("done" / "diverged" / "failed" / "busy" / "skipped"), "error", ...}``
     """
+    from filelock import FileLock, Timeout
+
     _configure_worker()
     spec = RunSpec.from_dict(spec_data)
     run_dir = spec.run_dir(results)
     run_dir.mkdir(parents=True, exist_ok=True)
+    # one process per run, across sweeps and machines: an OS lock, released when its process dies
+    lock = FileLock(str(run_dir / LOCK_FILE))
+    try:
+        lock.acquire(timeout=0)
+    except Timeout:
+        return {"key": spec.key, "status": "busy", "error": f"running in another sweep (it holds {lock.lock_file})"}
+    try:
+        status = run_status(run_dir)
+        if status in ("done", "diverged"):  # finished by another sweep while this one waited
+            return {"key": spec.key, "status": "skipped", "error": None}
+        return _execute_locked(spec, run_dir, command)
+    finally:
+        lock.release()
+
+
+def _execute_locked(spec: RunSpec, run_dir: Path, command: str) -> dict[str, Any]:
+    """:func:`execute_run` once its lock is held."""
     outcome: dict[str, Any] = {"key": spec.key, "status": "failed", "error": None}
     start = time.time()
     with (run_dir / STDOUT_FILE).open("a") as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
@@ -483,6 +505,8 @@ class SweepSummary:
     diverged: list[str] = dataclasses.field(default_factory=list)
     failed: dict[str, str] = dataclasses.field(default_factory=dict)
     skipped: list[str] = dataclasses.field(default_factory=list)
+    #: runs another sweep was running (their lock was held): not run here
+    busy: list[str] = dataclasses.field(default_factory=list)
 
     @property
     def ok(self) -> bool:
@@ -490,7 +514,56 @@ class SweepSummary:
         return not self.failed
 
 
-def _plan(runs: Sequence[RunSpec], results: Path, retry_failed: bool) -> tuple[list[RunSpec], dict[str, str]]:
+def spec_differences(run: RunSpec, run_dir: Path) -> list[str] | None:
+    """
+    The settings in which the run stored in ``run_dir`` (its ``spec.json``) differs from ``run``: ``None`` when
+    the folder holds no run, ``[]`` when it is the same run, ``["spec.json (unreadable)"]`` when the file is
+    damaged.
+    """
+    spec_file = run_dir / SPEC_FILE
+    if not spec_file.is_file():
+        return None
+    try:
+        stored = json.loads(spec_file.read_text())
+        stored.pop("order", None)
+    except (OSError, ValueError):
+        return [f"{SPEC_FILE} (unreadable)"]
+    wanted = run.identity()
+    return sorted(key for key in set(stored) | set(wanted) if stored.get(key) != wanted.get(key))
+
+
+def _set_aside(run_dir: Path, what: str) -> Path:
+    """Rename ``run_dir`` to ``<run_dir>.<what>-<time>`` (kept, never deleted) and return the new path."""
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    target, n = run_dir.with_name(f"{run_dir.name}.{what}-{stamp}"), 1
+    while target.exists():
+        target, n = run_dir.with_name(f"{run_dir.name}.{what}-{stamp}-{n}"), n + 1
+    os.replace(run_dir, target)
+    return target
+
+
+def _plan(
+    runs: Sequence[RunSpec], results: Path, retry_failed: bool, rerun_changed: bool = False
+) -> tuple[list[RunSpec], dict[str, str]]:
+    """
+    The runs to start and the ones to skip (with their status). Every run folder that exists is compared with
+    its run's settings first (finished runs too): changed runs raise :class:`SpecMismatchError`, or with
+    ``rerun_changed`` have their folder set aside (renamed, kept) and run again.
+    """
+    changed = {}
+    for run in runs:
+        differences = spec_differences(run, run.run_dir(results))
+        if differences:
+            changed[run.key] = differences
+    if changed and not rerun_changed:
+        listing = "\n".join(f"  {key}: {', '.join(keys)}" for key, keys in sorted(changed.items()))
+        raise SpecMismatchError(
+            f"{len(changed)} run folder(s) in {results} hold runs with other settings than the grid's (the keys "
+            f"that differ):\n{listing}\nUse another --results folder, or --rerun-changed to set those folders "
+            "aside (renamed <folder>.stale-<time>, nothing is deleted) and run them again."
+        )
+    for key in changed:
+        _set_aside(results / key, "stale")
     todo, skipped = [], {}
     for run in runs:
         status = run_status(run.run_dir(results))
@@ -516,6 +589,7 @@ def run_sweep(
     command: str = "",
     log: Callable[[str], None] | None = None,
     poll_seconds: float = 10.0,
+    rerun_changed: bool = False,
 ) -> SweepSummary:
     """
     Run the runs that are not finished yet as Ray tasks (one CPU each) and wait for all of them.
@@ -534,6 +608,8 @@ def run_sweep(
     :param command: the sweep command line (saved in every run folder)
     :param log: where progress lines go (default: print to stdout)
     :param poll_seconds: seconds between progress lines while nothing changes
+    :param rerun_changed: run folders whose settings differ from the grid's are set aside and run again
+        (default: :class:`SpecMismatchError` naming them and the keys that differ)
     :return: the summary (skipped runs are listed with their earlier status counted)
     """
     emit = log or (lambda line: print(line, flush=True))
@@ -541,7 +617,7 @@ def run_sweep(
         _check_algo(config, algo)  # here, not inside a Ray worker
     results = Path(results)
     results.mkdir(parents=True, exist_ok=True)
-    todo, skipped = _plan(runs, results, retry_failed)
+    todo, skipped = _plan(runs, results, retry_failed, rerun_changed)
     summary = SweepSummary(skipped=list(skipped))
     for key, status in skipped.items():
         if status == "failed":
@@ -574,13 +650,14 @@ def run_sweep(
         remote = ray.remote(num_cpus=1, max_retries=0)(execute_run)
         queue = list(todo)
         t0 = time.time()
-        counts = {"done": 0, "diverged": 0, "failed": 0}
+        counts = {"done": 0, "diverged": 0, "failed": 0, "busy": 0, "skipped": 0}
 
         def progress() -> None:
             finished = sum(counts.values())
             emit(
                 f"[sweep {_format_elapsed(time.time() - t0)}] {finished}/{len(todo)} finished "
-                f"(done {counts['done']}, diverged {counts['diverged']}, failed {counts['failed']}) | "
+                f"(done {counts['done']}, diverged {counts['diverged']}, failed {counts['failed']}, "
+                f"busy {counts['busy']}) | "
                 f"running {len(in_flight)} | queued {len(queue)} | skipped {len(skipped)} of {total}"
             )
 
@@ -607,6 +684,11 @@ def run_sweep(
                 elif status == "diverged":
                     summary.diverged.append(run.key)
                     emit(f"[sweep] DIVERGED {run.key}: {outcome['error']}")
+                elif status == "busy":
+                    summary.busy.append(run.key)
+                    emit(f"[sweep] BUSY {run.key}: {outcome['error']}; not run here")
+                elif status == "skipped":
+                    summary.skipped.append(run.key)
                 else:
                     summary.failed[run.key] = str(outcome["error"])
                     first_line = str(outcome["error"]).splitlines()[0] if outcome["error"] else "?"
@@ -635,6 +717,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local Ray (default: all)")
     parser.add_argument("--max-concurrent", type=int, default=None, help="at most this many runs at once")
     parser.add_argument("--retry-failed", action="store_true", help="re-run runs that failed in an earlier sweep")
+    parser.add_argument(
+        "--rerun-changed",
+        action="store_true",
+        help="set aside (rename) run folders whose settings differ from the grid's and run them again",
+    )
     parser.add_argument("--only", nargs="+", default=None, help="glob(s) on <config>/<env>/seed_<s> to run")
     parser.add_argument("--dry-run", action="store_true", help="list the runs and their status, run nothing")
     parser.add_argument("--poll", type=float, default=10.0, help="seconds between progress lines")
@@ -645,22 +732,30 @@ def main(argv: Sequence[str] | None = None) -> int:
         runs = [run for run in runs if any(fnmatch.fnmatch(run.key, pattern) for pattern in args.only)]
     if args.dry_run:
         for run in runs:
-            print(f"{run_status(run.run_dir(args.results)):12s} {run.key}  (algo {run.algo}, {run.n_timesteps} steps)")
+            run_dir = run.run_dir(args.results)
+            status = "changed" if spec_differences(run, run_dir) else run_status(run_dir)
+            print(f"{status:12s} {run.key}  (algo {run.algo}, {run.n_timesteps} steps)")
         return 0
     command = " ".join([Path(sys.executable).name, "-m", "sb3_stream.experiments.sweep", *(argv or sys.argv[1:])])
-    summary = run_sweep(
-        runs,
-        args.results,
-        address=args.address,
-        num_cpus=args.num_cpus,
-        max_concurrent=args.max_concurrent,
-        retry_failed=args.retry_failed,
-        command=command,
-        poll_seconds=args.poll,
-    )
+    try:
+        summary = run_sweep(
+            runs,
+            args.results,
+            address=args.address,
+            num_cpus=args.num_cpus,
+            max_concurrent=args.max_concurrent,
+            retry_failed=args.retry_failed,
+            command=command,
+            poll_seconds=args.poll,
+            rerun_changed=args.rerun_changed,
+        )
+    except (SpecMismatchError, ValueError) as error:  # changed runs, a grid naming an unknown algorithm
+        print(f"[sweep] {error}", file=sys.stderr)
+        return 2
     print(
         f"[sweep] finished: {len(summary.done)} done, {len(summary.diverged)} diverged, "
-        f"{len(summary.failed)} failed, {len(summary.skipped)} skipped (already finished or failed)"
+        f"{len(summary.failed)} failed, {len(summary.skipped)} skipped (already finished or failed), "
+        f"{len(summary.busy)} busy (running in another sweep)"
     )
     for key, error in summary.failed.items():
         print(f"  failed {key}: {error.splitlines()[0] if error else '?'}")
