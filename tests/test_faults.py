@@ -318,3 +318,92 @@ def test_killed_runs_lose_and_mix_nothing(tmp_path: Path) -> None:
     process = subprocess.Popen([sys.executable, "-c", script, json.dumps(run.to_dict())], stdout=subprocess.PIPE)
     assert json.loads(process.communicate()[0].decode().splitlines()[-1])["status"] == "done"
     _check_consistent(run.run_dir(tmp_path), 12_000)
+
+
+# ---------------------------------------------------------------------------------------------- divergence
+def _state(model: Any) -> dict[str, torch.Tensor]:
+    """Weights, observation statistics, every optimizer state tensor (traces) and the reward scaler."""
+    state = {f"policy.{k}": v.detach().clone() for k, v in model.policy.state_dict().items()}
+    for i, p in enumerate(model.policy.parameters()):
+        for key, value in model.policy.optimizer.state[p].items():
+            if torch.is_tensor(value):
+                state[f"optimizer.{i}.{key}"] = value.clone()
+    scaler = model.reward_scaler
+    rms = scaler.ret_rms
+    state["reward"] = torch.tensor([rms.count, float(rms.mean), float(rms.p), *scaler.returns], dtype=torch.float64)
+    return state
+
+
+DIVERGING = {
+    "ac_fused_overflowing_step": lambda: StreamAC(
+        "MlpPolicy", "CartPole-v1", learning_rate=1e30, actor_kappa=1e-30, critic_kappa=1e-30, seed=0, backend="fused"
+    ),
+    "ac_autograd_sgd": lambda: StreamAC(
+        "MlpPolicy", "CartPole-v1", optimizer="SGD", learning_rate=1e10, seed=0, backend="autograd"
+    ),
+    "q_fused_overflowing_step": lambda: StreamQ(
+        "MlpPolicy", "CartPole-v1", learning_rate=1e38, kappa=1e-38, seed=0, backend="fused"
+    ),
+    "q_autograd_sgd": lambda: StreamQ("MlpPolicy", "CartPole-v1", optimizer="SGD", learning_rate=1e10, seed=0),
+}
+
+
+@pytest.mark.parametrize("case", list(DIVERGING))
+def test_a_diverging_update_writes_nothing(case: str, tmp_path: Path) -> None:
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from sb3_stream import DivergenceError
+
+    class KeepState(BaseCallback):
+        """The state after every step (the state before the next one), by step count."""
+
+        def __init__(self) -> None:
+            super().__init__()
+            self.states: dict[int, dict[str, torch.Tensor]] = {}
+
+        def _on_training_start(self) -> None:
+            self.states[self.model.num_timesteps] = _state(self.model)
+
+        def _on_step(self) -> bool:
+            self.states[self.model.num_timesteps] = _state(self.model)
+            return True
+
+    model = DIVERGING[case]()
+    keep = KeepState()
+    with pytest.raises(DivergenceError, match=r"Nothing of this step was written|not finite"):
+        model.learn(3000, callback=keep)
+    # the diverging step is not counted, and the state is the one before it (an autograd learner also undoes an
+    # update whose outputs turned out non-finite at the next step)
+    expected = keep.states[model.num_timesteps]
+    after = _state(model)
+    assert after.keys() == expected.keys()
+    for key, value in expected.items():
+        torch.testing.assert_close(after[key], value, rtol=0, atol=0, equal_nan=False, msg=key)
+    # the model is usable: it saves, loads and trains on with a smaller step size
+    model.save(tmp_path / "model.zip")
+    loaded = type(model).load(tmp_path / "model.zip", env=gym.make("CartPole-v1"))
+    loaded.backend = "auto"  # (the fused kernels' self-check may refuse weights near 1e29: autograd then)
+    for group in loaded.policy.optimizer.param_groups:
+        group["lr"] = 1e-3 if "sgd" in case else 1.0
+        group["kappa"] = 2.0
+    # (weights grown to ~1e29 before the divergence may fail again at once: never with NaN written)
+    with contextlib.suppress(DivergenceError):
+        loaded.learn(200, reset_num_timesteps=False)
+    assert all(bool(torch.isfinite(p).all()) for p in loaded.policy.parameters())
+
+
+def test_acting_on_non_finite_inputs_or_weights_raises() -> None:
+    from sb3_stream import DivergenceError
+
+    model = StreamQ("MlpPolicy", "CartPole-v1", seed=0)
+    with pytest.raises(NonFiniteInputError, match="NaN"):
+        model.predict(np.array([0.0, np.nan, 0.0, 0.0], dtype=np.float32))
+    with torch.no_grad():
+        next(model.policy.q_net.parameters()).fill_(float("nan"))
+    with pytest.raises(DivergenceError, match="not finite"):  # (argmax would have answered action 0)
+        model.predict(np.zeros(4, dtype=np.float32), deterministic=True)
+    ac = StreamAC("MlpPolicy", "Pendulum-v1", seed=0)
+    with torch.no_grad():
+        ac.policy.action_net.bias.fill_(float("inf"))
+    with pytest.raises(DivergenceError, match="not finite"):
+        ac.predict(np.zeros(4, dtype=np.float32), deterministic=True)

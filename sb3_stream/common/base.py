@@ -473,8 +473,10 @@ class StreamAlgorithm(BaseAlgorithm):
     def _raise_divergence(self, delta: float, trace_norm: float) -> None:
         raise DivergenceError(
             f"{type(self).__name__} diverged at step {self.num_timesteps}: TD error δ={delta!r}, trace L1 norm "
-            f"‖z‖₁={trace_norm!r}. The update was not applied. Typical causes: a step size too large for the "
-            "optimizer (e.g. Adam without ObGD), unnormalized inputs, or non-finite network outputs."
+            f"‖z‖₁={trace_norm!r} (inf: a new weight or trace would not be finite). Nothing of this step was "
+            "written (weights, traces and normalization statistics are those before it), so the model can be saved "
+            "and trained on with a smaller step size. Typical causes: a step size too large for the optimizer "
+            "(e.g. Adam without ObGD), unnormalized inputs, or non-finite network outputs."
         )
 
     # ------------------------------------------------------------------ learn
@@ -514,22 +516,30 @@ class StreamAlgorithm(BaseAlgorithm):
         self._learn_start_time = time.time_ns()
         self._learn_start_steps = self.num_timesteps
 
-        callback.on_training_start(locals(), globals())
-        callback.on_rollout_start()
-        env = self.env
-        assert env is not None
         # observations are normalized once, as they arrive (statistics updated first: the paper's order)
         normalize = cast(Any, self.policy).obs_normalizer.update_normalize
         if env_was_reset or self._last_input is None:
             self._last_input = normalize(self._last_obs)
+        callback.on_training_start(locals(), globals())
+        callback.on_rollout_start()
+        env = self.env
+        assert env is not None
         # learn(callback=None) without a progress bar: nothing observes the per-step callback calls
         idle_callback = isinstance(callback, ConvertCallback) and callback.callback is None
-        self._steps_unobserved = idle_callback
+        self._steps_unobserved = self.learner.weights_unobserved = idle_callback
+        before: tuple[Any, ...] | None = None  # the statistics before the last step
         try:
             while self.num_timesteps < total_timesteps:
                 obs = self._last_input
                 # ``actions`` is what callbacks see (as in SB3): the batch sent to the environment
-                learner_action, actions = self._stream_step(obs)  # type: ignore[arg-type]
+                try:
+                    learner_action, actions = self._stream_step(obs)  # type: ignore[arg-type]
+                except DivergenceError:
+                    # the last update left weights with non-finite outputs: undo it where the learner can
+                    if before is not None and self.learner.undo_last_update():
+                        self._undo_step(before)
+                    raise
+                before = self._statistics_snapshot()  # restored if this step's update diverges
                 new_obs, rewards, dones, infos = env.step(actions)
                 self.num_timesteps += 1
                 reward = float(rewards[0])
@@ -544,7 +554,11 @@ class StreamAlgorithm(BaseAlgorithm):
                 else:
                     next_obs = new_input = normalize(new_obs)
                     terminated = False
-                self._stream_update(obs, learner_action, reward, next_obs, terminated, done, new_input)  # type: ignore[arg-type]
+                try:
+                    self._stream_update(obs, learner_action, reward, next_obs, terminated, done, new_input)  # type: ignore[arg-type]
+                except DivergenceError:
+                    self._undo_step(before)  # the learner wrote nothing; the statistics are put back
+                    raise
                 self._last_obs = new_obs  # type: ignore[assignment]
                 self._last_input = new_input
                 self._last_episode_starts = dones
@@ -569,6 +583,35 @@ class StreamAlgorithm(BaseAlgorithm):
         callback.on_rollout_end()
         callback.on_training_end()
         return self
+
+    def _statistics_snapshot(self) -> tuple[Any, ...]:
+        """The observation and reward statistics as they are now (cheap copies, once per step)."""
+        stats = cast(Any, self.policy).obs_normalizer.statistics
+        scaler = self.reward_scaler
+        reward = None
+        if scaler is not None:
+            rms = scaler.ret_rms
+            reward = (rms._count[0], float(rms.mean), float(rms.p), scaler.returns.copy())
+        return stats.mean.copy(), stats.p.copy(), stats._count[0], reward
+
+    def _undo_step(self, snapshot: tuple[Any, ...]) -> None:
+        """
+        After a divergence: the statistics as before the step, the step uncounted, and a new episode at the
+        next ``learn()`` (the environment has moved on).
+        """
+        self._restore_statistics(snapshot)
+        self.num_timesteps -= 1
+        self._last_obs = self._last_input = None  # type: ignore[assignment]
+
+    def _restore_statistics(self, snapshot: tuple[Any, ...]) -> None:
+        """Put back what :meth:`_statistics_snapshot` copied."""
+        mean, p, count, reward = snapshot
+        stats = cast(Any, self.policy).obs_normalizer.statistics
+        stats.mean[...], stats.p[...], stats._count[0] = mean, p, count
+        if reward is not None and self.reward_scaler is not None:
+            rms = self.reward_scaler.ret_rms
+            rms._count[0], rms.mean[()], rms.p[()] = reward[0], reward[1], reward[2]
+            self.reward_scaler.returns[:] = reward[3]
 
     def _record_step_statistics(self) -> None:
         """Write the means of the per-update statistics (subclasses add their own keys)."""
@@ -609,6 +652,13 @@ class StreamAlgorithm(BaseAlgorithm):
         leaves the previous file intact, and a reader never sees half a file.
         """
         check_finite_parameters(self.policy)
+        if self._last_obs is not None:  # finite weights can still give NaN outputs (overflowing activations)
+            try:
+                self.policy.predict(self._last_obs, deterministic=True)
+            except NotImplementedError:  # (StreamTD has no actions)
+                pass
+            except DivergenceError as error:
+                raise DivergenceError(f"The model is not saved: {error}") from None
         if not isinstance(path, (str, pathlib.Path)):
             super().save(path, exclude=exclude, include=include)
             return

@@ -71,6 +71,8 @@ class ACLearner(ABC):
     fixed_hyperparameters: bool = False
     #: the learner sums the statistics of its updates itself (see :meth:`pop_statistics`)
     accumulates_statistics: ClassVar[bool] = False
+    #: set by the algorithm while nothing but the learner can write the weights (no callback in ``learn``)
+    weights_unobserved: bool = False
 
     @abstractmethod
     def act(self, obs: np.ndarray, noise: np.ndarray) -> np.ndarray:
@@ -112,9 +114,17 @@ class ACLearner(ABC):
         observation of the next episode); a learner may run the actor's forward pass on it with the
         new weights now. It changes no result.
 
-        Must not change any weight when δ or a trace norm is not finite (the caller raises; traces may
-        already hold this step's gradient).
+        Writes nothing (weights, traces, optimizer state) when the result would not be finite: δ, a trace
+        norm, a new weight or trace; the report then holds a non-finite δ or trace norm (the caller raises).
         """
+
+    def undo_last_update(self) -> bool:
+        """
+        Put the weights and optimizer state back as they were before the last :meth:`update`, when that update
+        turned out to give non-finite outputs (seen at the next forward pass). ``False`` when this learner keeps
+        no copy (the fused kernels check before writing instead): nothing is changed then.
+        """
+        return False
 
     def update_and_act(
         self,
@@ -165,6 +175,8 @@ class ValueLearner(ABC):
     """
 
     backend: ClassVar[str]
+    #: set by the algorithm while nothing but the learner can write the weights (no callback in ``learn``)
+    weights_unobserved: bool = False
 
     @abstractmethod
     def values(self, obs: np.ndarray) -> np.ndarray:
@@ -176,6 +188,14 @@ class ValueLearner(ABC):
         ``δ = target − q̂(S, index)``; if ``cut_trace`` the trace is zeroed first (Watkins' cut after a
         non-greedy action); ``z ← γλ z + ∇q̂(S, index)``; ObGD step; trace zeroed afterwards if ``reset``.
 
-        Must not change any weight when δ or the trace norm is not finite (the caller raises; traces may
-        already hold this step's gradient).
+        Writes nothing (weights, traces, optimizer state) when the result would not be finite: δ, the trace
+        norm, a new weight or trace; the report then holds a non-finite δ or trace norm (the caller raises).
         """
+
+    def undo_last_update(self) -> bool:
+        """
+        Put the weights and optimizer state back as they were before the last :meth:`update`, when that update
+        turned out to give non-finite outputs (seen at the next forward pass). ``False`` when this learner keeps
+        no copy (the fused kernels check before writing instead): nothing is changed then.
+        """
+        return False

@@ -17,6 +17,48 @@ from torch import nn
 from sb3_stream.common.learner import ValueLearner, ValueUpdateInfo
 
 
+class StepGuard:
+    """
+    Undo for one optimizer step whose result is not finite (the autograd learners): :meth:`save` copies the
+    weights and every tensor of the optimizer state (eligibility traces, second moments) of the optimizer's
+    parameters; :meth:`finite` checks them after the step; :meth:`restore` puts the copies back exactly.
+
+    :param optimizer: the stream optimizer
+    """
+
+    def __init__(self, optimizer: torch.optim.Optimizer) -> None:
+        self.optimizer = optimizer
+        self.params = [p for group in optimizer.param_groups for p in group["params"]]
+        self._weights: list[torch.Tensor] = []
+        self._state: list[dict[str, Any]] = []
+        self.saved = False
+
+    def save(self) -> None:
+        state = self.optimizer.state
+        self._weights = [p.detach().clone() for p in self.params]
+        self._state = [
+            {key: value.clone() if torch.is_tensor(value) else value for key, value in state[p].items()}
+            for p in self.params
+        ]
+        self.saved = True
+
+    def finite(self) -> bool:
+        state = self.optimizer.state
+        tensors = [*self.params, *(v for p in self.params for v in state[p].values() if torch.is_tensor(v))]
+        return all(bool(torch.isfinite(t).all()) for t in tensors)
+
+    @torch.no_grad()
+    def restore(self) -> bool:
+        """Put back the copies of the last :meth:`save` (once); ``False`` when there are none."""
+        if not self.saved:
+            return False
+        for p, saved, saved_state in zip(self.params, self._weights, self._state, strict=True):
+            p.copy_(saved)
+            self.optimizer.state[p] = saved_state
+        self.saved = False
+        return True
+
+
 class AutogradValueLearner(ValueLearner):
     """
     The reference value-network update with PyTorch autograd; works for any network (any features
@@ -26,7 +68,8 @@ class AutogradValueLearner(ValueLearner):
 
     Per :meth:`update`: ``δ = target − q̂(S, index)``; if ``cut_trace`` the trace is zeroed; the
     gradient ``∇q̂(S, index)`` is written to ``p.grad`` and ``optimizer.step(δ, reset)`` applies
-    ``z ← γλ z + ∇q̂(S, index)`` and the (ObGD) step. Nothing changes when δ is not finite.
+    ``z ← γλ z + ∇q̂(S, index)`` and the (ObGD) step. Nothing changes when δ is not finite, and a step that
+    would leave a non-finite weight or trace is undone exactly (:class:`StepGuard`).
 
     Forward reuse: :meth:`values` keeps the autograd graph of its last two observations; an
     :meth:`update` on one of those *same array objects* backpropagates through it instead of running
@@ -48,6 +91,7 @@ class AutogradValueLearner(ValueLearner):
         parameter = next(network.parameters(), None)
         self.device = parameter.device if parameter is not None else torch.device("cpu")
         self._parameters = list(network.parameters())
+        self._guard = StepGuard(optimizer)
         # (observation array, weights version, output with its graph); the array is kept so that its id
         # stays unique while cached
         self._cache: list[tuple[np.ndarray, int, torch.Tensor]] = []
@@ -82,6 +126,7 @@ class AutogradValueLearner(ValueLearner):
         if not math.isfinite(delta):
             return ValueUpdateInfo(delta, math.nan, math.nan)
         optimizer = self.optimizer
+        self._guard.save()
         if cut_trace:
             optimizer.reset_traces()  # type: ignore[attr-defined]
         optimizer.zero_grad(set_to_none=True)
@@ -91,7 +136,14 @@ class AutogradValueLearner(ValueLearner):
         optimizer.step(delta, reset=reset)  # type: ignore[call-arg, call-overload]
         scale = optimizer.last_step_scale[0]  # type: ignore[attr-defined]
         trace_norm = optimizer.last_trace_norm[0]  # type: ignore[attr-defined]
+        if not (math.isfinite(trace_norm) and self._guard.finite()):
+            self._guard.restore()  # the result is not finite: nothing of this step remains
+            return ValueUpdateInfo(delta, math.nan, math.inf)
         return ValueUpdateInfo(delta, scale, trace_norm)
+
+    def undo_last_update(self) -> bool:
+        self._cache = []
+        return self._guard.restore()
 
 
 def select_learner(

@@ -9,6 +9,7 @@ from gymnasium import spaces
 from stable_baselines3.common.type_aliases import PyTorchObs
 
 from sb3_stream.common.normalize import NonFiniteInputError, ObservationNormalizer
+from sb3_stream.common.utils import DivergenceError
 
 
 class NormalizedInputPolicy:
@@ -17,7 +18,8 @@ class NormalizedInputPolicy:
     :class:`~sb3_stream.common.normalize.ObservationNormalizer` (``obs_normalizer``), so ``predict``,
     ``forward`` and every other public way of acting take the environment's own observations (plus the
     time feature when trained with it). ``obs_to_tensor`` rejects non-finite observations and explains a
-    missing time feature.
+    missing time feature; ``predict`` raises :class:`~sb3_stream.common.utils.DivergenceError` instead of
+    returning actions computed from non-finite network outputs.
     """
 
     observation_space: spaces.Space
@@ -47,3 +49,26 @@ class NormalizedInputPolicy:
                     f"The observation holds NaN or Inf values: {obs!r}; a policy cannot act on it"
                 )
         return super().obs_to_tensor(observation)  # type: ignore[misc]
+
+    def predict(
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        try:
+            actions, state = super().predict(observation, state, episode_start, deterministic)  # type: ignore[misc]
+        except ValueError as error:
+            if "invalid values" not in str(error):  # (torch's distribution check on non-finite parameters)
+                raise
+            raise DivergenceError(_NON_FINITE_OUTPUTS) from error
+        if actions.dtype.kind == "f" and not np.isfinite(actions).all():
+            raise DivergenceError(_NON_FINITE_OUTPUTS)
+        return actions, state
+
+
+_NON_FINITE_OUTPUTS = (
+    "The policy's outputs are not finite (NaN or Inf weights, from a diverged training run): it cannot act. "
+    "Load an earlier checkpoint, or retrain with a smaller step size."
+)

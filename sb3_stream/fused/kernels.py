@@ -112,6 +112,14 @@ SOFTMAX = 1
 OK = 0
 BAD_DELTA = 1
 BAD_NORM = 2
+#: the step would make a weight (or an Adaptive ObGD second moment) overflow: nothing was written
+BAD_WEIGHTS = 3
+
+#: what the update checks before writing: new traces and weights stay below this in magnitude (float32's
+#: largest value is 3.4e38; the margin covers rounding), and for Adaptive ObGD ``|δ|·‖z‖₁`` below
+#: ``SAFE_SQRT`` (so that ``(δz)²`` cannot overflow the second moments)
+SAFE_MAX = 1.0e38
+SAFE_SQRT = 1.0e19
 
 #: layout of the float64 hyperparameter array of ac_update: γ, τ, then one block per network (actor at HP_A,
 #: critic at HP_C) of α, κ, γλ and, for Adaptive ObGD, β₂, ε, bias correction (1.0 / 0.0)
@@ -149,6 +157,10 @@ I_ZNORM_C = 7
 I_V = 8
 I_V_NEXT = 9
 I_INDEX = 10  # ac_update: the sampled next action of a softmax policy
+# upper bounds of max |w| of the actor / the critic (value_update: I_WMAX_C), kept by the caller and raised by
+# every update by the largest possible weight change |coef|·bound norm
+I_WMAX_A = 11
+I_WMAX_C = 12
 INFO = 16
 
 _FLAGS = dict(nogil=True, error_model="numpy", boundscheck=False)
@@ -979,6 +991,20 @@ def _apply(
             s[0] += 1.0
 
 
+@_jit(f"boolean({_NET}, float64[::1], int64, float64, float64, float64, float64)")
+def _safe_step(
+    net: np.ndarray, info: np.ndarray, wmax: int, delta: float, coef: float, bound: float, znorm: float
+) -> bool:
+    """
+    Whether the step ``w += coef·u`` (``|u_i| ≤ bound``) keeps every new trace, weight and second moment
+    finite: ``‖z‖₁ < SAFE_MAX``, ``|coef| < SAFE_MAX``, ``max|w| + |coef|·bound < SAFE_MAX`` (``info[wmax]``
+    bounds max|w|) and, for Adaptive ObGD, ``|δ|·‖z‖₁ < SAFE_SQRT``. Checked before anything is written.
+    """
+    if not (znorm < SAFE_MAX and abs(coef) < SAFE_MAX and info[wmax] + abs(coef) * bound < SAFE_MAX):
+        return False  # (coef itself is applied as a float32: inf·0 would write NaN)
+    return not net[H_ADAPTIVE] or abs(delta) * znorm < SAFE_SQRT
+
+
 @_jit("float64(float64, float64, float64, float64)")
 def _scale(lr: float, kappa: float, delta: float, norm: float) -> float:
     """ObGD's ``α_eff / α`` for the bound ``M = α κ max(|δ|, 1) norm``; NaN when ``M`` is not finite."""
@@ -1194,9 +1220,16 @@ def ac_update(
     info[I_ZNORM_C] = znorm_c
     if not (math.isfinite(scale_a) and math.isfinite(scale_c) and math.isfinite(znorm_a) and math.isfinite(znorm_c)):
         return BAD_NORM
+    coef_a = lr_a * scale_a * delta
+    coef_c = lr_c * scale_c * delta
+    if not (_safe_step(anet, info, I_WMAX_A, delta, coef_a, bound_a, znorm_a) and
+            _safe_step(cnet, info, I_WMAX_C, delta, coef_c, bound_c, znorm_c)):  # fmt: skip
+        return BAD_WEIGHTS
     rs = reset != 0
-    _apply(anet, 0, dec_a, np.float32(lr_a * scale_a * delta), rs, delta, beta2_a, eps_a, bc_a)
-    _apply(cnet, cbase, dec_c, np.float32(lr_c * scale_c * delta), rs, delta, beta2_c, eps_c, bc_c)
+    _apply(anet, 0, dec_a, np.float32(coef_a), rs, delta, beta2_a, eps_a, bc_a)
+    _apply(cnet, cbase, dec_c, np.float32(coef_c), rs, delta, beta2_c, eps_c, bc_c)
+    info[I_WMAX_A] += abs(coef_a) * bound_a
+    info[I_WMAX_C] += abs(coef_c) * bound_c
     stats[S_COUNT] += 1.0
     stats[S_ABS_DELTA] += abs(delta)
     stats[S_ENTROPY] += info[I_ENTROPY]
@@ -1256,5 +1289,9 @@ def value_update(
     info[I_ZNORM_C] = znorm
     if not (math.isfinite(scale) and math.isfinite(znorm)):
         return BAD_NORM
-    _apply(net, base, dec, np.float32(lr * scale * delta), reset != 0, delta, beta2, eps, bias_correction)
+    coef = lr * scale * delta
+    if not _safe_step(net, info, I_WMAX_C, delta, coef, bound, znorm):
+        return BAD_WEIGHTS
+    _apply(net, base, dec, np.float32(coef), reset != 0, delta, beta2, eps, bias_correction)
+    info[I_WMAX_C] += abs(coef) * bound
     return OK

@@ -62,6 +62,47 @@ VERIFY_TOLERANCE = 1e-5
 _F32 = np.dtype(np.float32)
 _F64 = np.dtype(np.float64)
 _VERSION = operator.attrgetter("_version")
+
+
+def _max_abs(params: list[torch.Tensor]) -> float:
+    """``max |w|`` over ``params`` (NaN / Inf when a weight is not finite)."""
+    with torch.no_grad():
+        return max((float(p.detach().abs().max()) for p in params if p.numel()), default=0.0)
+
+
+class _WeightBounds:
+    """
+    The upper bounds of ``max |w|`` that the update kernels check before writing (``info[I_WMAX_*]``): exact
+    when (re)computed, raised by every update by its largest possible weight change, recomputed when torch
+    wrote a weight (version counters) and once before a step is refused for them.
+
+    :param info: the learner's kernel info array
+    :param groups: ``(info index, weights)`` per network
+    """
+
+    def __init__(self, info: np.ndarray, groups: list[tuple[int, list[torch.Tensor]]]) -> None:
+        self.info = info
+        self.groups = groups
+        self.version = -1
+        self.exact = False
+        self.reset()
+
+    def _version(self) -> int:
+        return sum(sum(map(_VERSION, weights)) for _, weights in self.groups)
+
+    def reset(self) -> None:
+        """Recompute the bounds exactly."""
+        for index, weights in self.groups:
+            self.info[index] = _max_abs(weights)
+        self.version = self._version()
+        self.exact = True
+
+    def check_external_writes(self) -> None:
+        """Recompute the bounds if torch wrote a weight since they were computed."""
+        if self._version() != self.version:
+            self.reset()
+
+
 _KERNELS: ModuleType | None = None
 _KERNEL_ERROR: str | None = None
 _COMPILE_SECONDS = 0.0
@@ -389,6 +430,9 @@ class FusedACLearner(ACLearner):
         # update() unpacks the first six info fields in this order
         assert tuple(range(6)) == (k.I_DELTA, k.I_ENTROPY, k.I_SCALE_A, k.I_SCALE_C, k.I_BNORM_A, k.I_BNORM_C)
         self._info = np.zeros(k.INFO, dtype=np.float64)
+        self._weight_bounds = _WeightBounds(
+            self._info, [(k.I_WMAX_A, params_a + extra_a), (k.I_WMAX_C, params_c + extra_c)]
+        )
         self._stats = np.zeros(k.AC_STATS, dtype=np.float64)
         self._hp = np.zeros(k.AC_HP, dtype=np.float64)
         self._hp[k.HP_GAMMA] = self.gamma
@@ -658,6 +702,9 @@ class FusedACLearner(ACLearner):
         opt = self.optimizer
         if opt.state is not self._state:  # load_state_dict replaced the state tensors
             self._bind()
+            self._weight_bounds.reset()
+        elif not self.weights_unobserved:
+            self._weight_bounds.check_external_writes()
         # reuse the actor forward pass of ``obs`` if act() or prepared() just checked it
         ready = 1 if obs is self._checked_obs and obs is self._act_obs else 0
         self._act_obs = self._checked_obs = None
@@ -672,12 +719,17 @@ class FusedACLearner(ACLearner):
             action_i = int(action)
             if not 0 <= action_i < self._action_dim:
                 raise ValueError(f"Invalid action {action!r} for {self._action_dim} actions")
-        status = k.ac_update(
-            self._actor.net, self._critic.net, x, x_next, x_act, draws, low, high, self._action, env_action,
-            action_f, action_i, self._dist, float(reward), 1 if terminated else 0, 1 if reset else 0, ready,
-            self._hp if self.fixed_hyperparameters and self._hp_key is not None else self._hyperparameters(),
-            self._info, self._stats,
-        )  # fmt: skip
+        hp = self._hp if self.fixed_hyperparameters and self._hp_key is not None else self._hyperparameters()
+        for _attempt in range(2):
+            status = k.ac_update(
+                self._actor.net, self._critic.net, x, x_next, x_act, draws, low, high, self._action, env_action,
+                action_f, action_i, self._dist, float(reward), 1 if terminated else 0, 1 if reset else 0, ready,
+                hp, self._info, self._stats,
+            )  # fmt: skip
+            if status != k.BAD_WEIGHTS or self._weight_bounds.exact:
+                break
+            self._weight_bounds.reset()  # the bound of max|w| may be loose: refuse the step only on the exact one
+        self._weight_bounds.exact = self._weight_bounds.exact and status != k.OK
         delta, entropy, scale_a, scale_c, norm_a, norm_c = self._info.tolist()[:6]
         if status == k.BAD_DELTA:
             return tuple.__new__(ACUpdateInfo, (delta, entropy, math.nan, math.nan, math.nan))  # type: ignore[type-var]
@@ -751,6 +803,7 @@ class FusedValueLearner(ValueLearner):
         _check_params(extra, "optimizer group")
         self._program = Program.build(layers, [], extra, self._in_size)
         self._info = np.zeros(self._k.INFO, dtype=np.float64)
+        self._weight_bounds = _WeightBounds(self._info, [(self._k.I_WMAX_C, params + extra)])
         self._out = np.zeros(self.n_outputs, dtype=np.float32)
         self._slot_obs: list[np.ndarray | None] = [None, None]
         self._next_slot = 0
@@ -797,6 +850,9 @@ class FusedValueLearner(ValueLearner):
         opt = self.optimizer
         if opt.state is not self._state:  # load_state_dict replaced the state tensors
             self._bind()
+            self._weight_bounds.reset()
+        elif not self.weights_unobserved:
+            self._weight_bounds.check_external_writes()
         index = int(index)
         if not 0 <= index < self.n_outputs:
             raise IndexError(f"output index {index} out of range for {self.n_outputs} outputs")
@@ -809,10 +865,16 @@ class FusedValueLearner(ValueLearner):
             beta2, eps, bc = float(g["beta2"]), float(g["eps"]), int(bool(g["bias_correction"]))
         else:
             beta2, eps, bc = 0.0, 0.0, 0
-        status = k.value_update(
-            self._program.net, x, slot, index, float(target), int(bool(cut_trace)), int(bool(reset)),
-            float(g["lr"]), float(g["kappa"]), float(g["gamma"] * g["lamda"]), beta2, eps, bc, self._info,
-        )  # fmt: skip
+        for _attempt in range(2):
+            status = k.value_update(
+                self._program.net, x, slot, index, float(target), int(bool(cut_trace)), int(bool(reset)),
+                float(g["lr"]), float(g["kappa"]), float(g["gamma"] * g["lamda"]), beta2, eps, bc, self._info,
+            )  # fmt: skip
+            if status != k.BAD_WEIGHTS or self._weight_bounds.exact:
+                break
+            self._weight_bounds.reset()  # the bound of max|w| may be loose: refuse the step only on the exact one
+            slot = -1  # (the cached forward pass is still valid; recomputing it is simpler)
+        self._weight_bounds.exact = self._weight_bounds.exact and status != k.OK
         info = self._info
         delta = float(info[k.I_DELTA])
         if status == k.BAD_DELTA:

@@ -19,6 +19,7 @@ from sb3_stream.common.layers import LayerNormLeakyReLU, LeakyReLU
 from sb3_stream.common.optim import ObGD
 from sb3_stream.common.policies import NormalizedInputPolicy
 from sb3_stream.common.torch_layers import with_layer_norm_switch
+from sb3_stream.common.utils import DivergenceError
 
 
 class SoftplusGaussianDistribution(DiagGaussianDistribution):
@@ -210,6 +211,15 @@ class StreamACPolicy(NormalizedInputPolicy, ActorCriticPolicy):
     def predict_values(self, obs: PyTorchObs) -> torch.Tensor:
         """v̂(S) for a batch of the environment's own observations, shape ``(batch, 1)``."""
         return self.critic_value(self.obs_normalizer(obs))  # type: ignore[arg-type]
+
+    def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> torch.Tensor:
+        actions = super()._predict(observation, deterministic)
+        if not bool(torch.isfinite(actions).all()):  # (before predict clips an infinite mean to the bounds)
+            raise DivergenceError(
+                "The policy's actions are not finite (NaN or Inf weights, from a diverged training run): it cannot "
+                "act. Load an earlier checkpoint, or retrain with a smaller step size."
+            )
+        return actions
 
     def actor_distribution(self, x: torch.Tensor) -> Distribution:
         """π(·|S) from network inputs ``x`` (normalized observations)."""

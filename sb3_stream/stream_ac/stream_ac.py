@@ -13,8 +13,9 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 
 from sb3_stream.common.base import StreamAlgorithm, sign
 from sb3_stream.common.learner import ACLearner, ACUpdateInfo
-from sb3_stream.common.learners import select_learner
+from sb3_stream.common.learners import StepGuard, select_learner
 from sb3_stream.common.optim import StreamOptimizer
+from sb3_stream.common.utils import DivergenceError
 from sb3_stream.stream_ac.policies import CnnPolicy, MlpPolicy, StreamACPolicy
 
 SelfStreamAC = TypeVar("SelfStreamAC", bound="StreamAC")
@@ -53,13 +54,17 @@ class AutogradACLearner(ACLearner):
         self.entropy_coef = entropy_coef
         self.continuous = isinstance(policy.action_space, spaces.Box)
         self.device = policy.device
+        self._guard = StepGuard(self.optimizer)
 
     def _tensor(self, obs: np.ndarray) -> torch.Tensor:
         return torch.as_tensor(obs, device=self.device)
 
     def act(self, obs: np.ndarray, noise: np.ndarray) -> np.ndarray:
         with torch.no_grad():
-            dist: Any = self.policy.actor_distribution(self._tensor(obs)).distribution
+            try:
+                dist: Any = self.policy.actor_distribution(self._tensor(obs)).distribution
+            except ValueError as error:  # torch's distribution check: the policy outputs are not finite
+                raise DivergenceError(f"The policy's outputs on the observation are not finite: {error}") from None
             if self.continuous:
                 action = dist.mean[0] + dist.stddev[0] * torch.as_tensor(noise, dtype=dist.mean.dtype)
                 return action.cpu().numpy()
@@ -82,11 +87,16 @@ class AutogradACLearner(ACLearner):
             v_next = 0.0 if terminated else float(policy.critic_value(self._tensor(next_obs)))
         v = policy.critic_value(S).sum()  # v̂(S, w)
         delta = reward + self.gamma * v_next - float(v.detach())  # δ = R + γ v̂(S′) − v̂(S)
-        dist = policy.actor_distribution(S)
+        try:
+            dist = policy.actor_distribution(S)
+        except ValueError:  # torch's distribution check: the policy outputs are not finite
+            return ACUpdateInfo(math.nan, math.nan, math.nan, math.nan, math.nan)
         A = torch.as_tensor(action, device=self.device)[None]
         log_prob = dist.log_prob(A).sum()  # log π(A|S, θ)
         entropy = cast(torch.Tensor, dist.entropy()).sum()  # H(π(·|S, θ))
         entropy_value = float(entropy.detach())
+        if not math.isfinite(float(log_prob.detach()) + entropy_value):
+            return ACUpdateInfo(math.nan, entropy_value, math.nan, math.nan, math.nan)
         # One backward: the actor and critic share no parameters, so p.grad holds ∇_w v̂(S) for the
         # critic and ∇_θ(log π(A|S) + τ sign(δ) H) for the actor.
         self.policy.optimizer.zero_grad(set_to_none=True)
@@ -94,9 +104,30 @@ class AutogradACLearner(ACLearner):
         if not math.isfinite(delta):
             return ACUpdateInfo(delta, entropy_value, math.nan, math.nan, math.nan)
         # z ← γλz + ∇…; w ← w + α_eff δ z (ObGD with κ_π for θ, κ_v for w); z ← 0 at episode end
+        self._guard.save()
         self.optimizer.step(delta, reset=reset)
         scales, norms = self.optimizer.last_step_scale, self.optimizer.last_trace_norm
-        return ACUpdateInfo(delta, entropy_value, scales[0], scales[1], norms[0] + norms[1])
+        trace_norm = norms[0] + norms[1]
+        if not (math.isfinite(trace_norm) and self._guard.finite() and self._outputs_finite(next_act_obs)):
+            self._guard.restore()  # a non-finite weight, trace or output: nothing of this step remains
+            return ACUpdateInfo(delta, entropy_value, math.nan, math.nan, math.inf)
+        return ACUpdateInfo(delta, entropy_value, scales[0], scales[1], trace_norm)
+
+    def undo_last_update(self) -> bool:
+        return self._guard.restore()
+
+    def _outputs_finite(self, obs: np.ndarray | None) -> bool:
+        """Whether v̂ and π(·|S) with the new weights are finite on the next observation acted on."""
+        if obs is None:
+            return True
+        with torch.no_grad():
+            x = self._tensor(obs)
+            try:
+                dist: Any = self.policy.actor_distribution(x).distribution
+            except ValueError:  # torch's distribution check on non-finite parameters
+                return False
+            params = (dist.mean, dist.stddev) if self.continuous else (dist.probs,)
+            return all(bool(torch.isfinite(t).all()) for t in (*params, self.policy.critic_value(x)))
 
 
 class StreamAC(StreamAlgorithm):
@@ -276,7 +307,13 @@ class StreamAC(StreamAlgorithm):
         noise = self._pending_noise if self._pending_noise is not None else self._draw()
         self._pending_action = self._pending_obs = self._pending_noise = None
         if self._action_low is not None and self._action_high is not None:
-            return self.learner.act_clipped(obs, noise, self._action_low, self._action_high)
+            action, env_action = self.learner.act_clipped(obs, noise, self._action_low, self._action_high)
+            if not math.isfinite(float(action.sum())):
+                raise DivergenceError(
+                    f"{type(self).__name__} diverged at step {self.num_timesteps}: the policy's action is not finite "
+                    f"({action!r}); the last update left weights whose outputs are NaN / Inf"
+                )
+            return action, env_action
         action = self.learner.act(obs, noise)
         return action, action[None]
 

@@ -20,6 +20,7 @@ from sb3_stream.common.layers import LayerNormLeakyReLU, LeakyReLU
 from sb3_stream.common.optim import ObGD
 from sb3_stream.common.policies import NormalizedInputPolicy
 from sb3_stream.common.torch_layers import with_layer_norm_switch
+from sb3_stream.common.utils import DivergenceError
 
 
 class StreamQPolicy(NormalizedInputPolicy, BasePolicy):
@@ -151,7 +152,13 @@ class StreamQPolicy(NormalizedInputPolicy, BasePolicy):
 
     def _predict(self, obs: PyTorchObs, deterministic: bool = True) -> torch.Tensor:
         # greedy action; torch.argmax returns the first maximal index (ties → lowest action)
-        return self.q_values(obs).argmax(dim=1)
+        q = self.q_values(obs)
+        if not bool(torch.isfinite(q).all()):  # argmax would silently pick action 0
+            raise DivergenceError(
+                "The action values q̂(S, ·) are not finite (NaN or Inf weights, from a diverged training run): "
+                "the greedy action is undefined. Load an earlier checkpoint, or retrain with a smaller step size."
+            )
+        return q.argmax(dim=1)
 
 
 MlpPolicy = StreamQPolicy

@@ -27,6 +27,7 @@ at 5% of the steps of ``learn``) is the default; the official MinAtar figures us
 
 from __future__ import annotations
 
+import math
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -39,6 +40,7 @@ from stable_baselines3.common.utils import LinearSchedule
 from sb3_stream.common.base import StreamAlgorithm, is_finite
 from sb3_stream.common.learner import ValueLearner
 from sb3_stream.common.learners import make_value_learner
+from sb3_stream.common.utils import DivergenceError
 from sb3_stream.stream_q.policies import AtariPolicy, CnnPolicy, MinAtarPolicy, MlpPolicy, StreamQPolicy
 
 SelfStreamQ = TypeVar("SelfStreamQ", bound="StreamQ")
@@ -216,6 +218,11 @@ class StreamQ(StreamAlgorithm):
         :return: the action and whether it is non-greedy (differs from the greedy action)
         """
         self.exploration_rate = self.exploration_schedule(self._current_progress_remaining)
+        if not math.isfinite(float(q_values.sum())):  # argmax would silently pick action 0
+            raise DivergenceError(
+                f"{type(self).__name__} diverged at step {self.num_timesteps}: q̂(S, ·) = {q_values!r} is not finite; "
+                "the last update left weights whose outputs are NaN / Inf"
+            )
         greedy = int(np.argmax(q_values))  # first maximal index: ties → lowest action
         if self.rng.random() < self.exploration_rate:
             action = int(self.rng.integers(self._n_actions))
