@@ -749,8 +749,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             poll_seconds=args.poll,
             rerun_changed=args.rerun_changed,
         )
-    except (SpecMismatchError, ValueError) as error:  # changed runs, a grid naming an unknown algorithm
-        print(f"[sweep] {error}", file=sys.stderr)
+    except (SpecMismatchError, ValueError) as problem:  # changed runs, a grid naming an unknown algorithm
+        print(f"[sweep] {problem}", file=sys.stderr)
         return 2
     print(
         f"[sweep] finished: {len(summary.done)} done, {len(summary.diverged)} diverged, "

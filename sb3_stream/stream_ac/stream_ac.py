@@ -54,7 +54,7 @@ class AutogradACLearner(ACLearner):
         self.entropy_coef = entropy_coef
         self.continuous = isinstance(policy.action_space, spaces.Box)
         self.device = policy.device
-        self._guard = StepGuard(self.optimizer)
+        self._guard = StepGuard(policy.optimizer)
 
     def _tensor(self, obs: np.ndarray) -> torch.Tensor:
         return torch.as_tensor(obs, device=self.device)
