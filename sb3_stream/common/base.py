@@ -527,7 +527,7 @@ class StreamAlgorithm(BaseAlgorithm):
         # learn(callback=None) without a progress bar: nothing observes the per-step callback calls
         idle_callback = isinstance(callback, ConvertCallback) and callback.callback is None
         self._steps_unobserved = self.learner.weights_unobserved = idle_callback
-        before: tuple[Any, ...] | None = None  # the statistics before the last step
+        before = _StatisticsUndo(cast(Any, self.policy).obs_normalizer.statistics, self.reward_scaler)
         try:
             while self.num_timesteps < total_timesteps:
                 obs = self._last_input
@@ -536,10 +536,10 @@ class StreamAlgorithm(BaseAlgorithm):
                     learner_action, actions = self._stream_step(obs)  # type: ignore[arg-type]
                 except DivergenceError:
                     # the last update left weights with non-finite outputs: undo it where the learner can
-                    if before is not None and self.learner.undo_last_update():
+                    if before.saved and self.learner.undo_last_update():
                         self._undo_step(before)
                     raise
-                before = self._statistics_snapshot()  # restored if this step's update diverges
+                before.save()  # restored if this step's update diverges
                 new_obs, rewards, dones, infos = env.step(actions)
                 self.num_timesteps += 1
                 reward = float(rewards[0])
@@ -584,34 +584,14 @@ class StreamAlgorithm(BaseAlgorithm):
         callback.on_training_end()
         return self
 
-    def _statistics_snapshot(self) -> tuple[Any, ...]:
-        """The observation and reward statistics as they are now (cheap copies, once per step)."""
-        stats = cast(Any, self.policy).obs_normalizer.statistics
-        scaler = self.reward_scaler
-        reward = None
-        if scaler is not None:
-            rms = scaler.ret_rms
-            reward = (rms._count[0], float(rms.mean), float(rms.p), scaler.returns.copy())
-        return stats.mean.copy(), stats.p.copy(), stats._count[0], reward
-
-    def _undo_step(self, snapshot: tuple[Any, ...]) -> None:
+    def _undo_step(self, undo: _StatisticsUndo) -> None:
         """
         After a divergence: the statistics as before the step, the step uncounted, and a new episode at the
         next ``learn()`` (the environment has moved on).
         """
-        self._restore_statistics(snapshot)
+        undo.restore()
         self.num_timesteps -= 1
         self._last_obs = self._last_input = None  # type: ignore[assignment]
-
-    def _restore_statistics(self, snapshot: tuple[Any, ...]) -> None:
-        """Put back what :meth:`_statistics_snapshot` copied."""
-        mean, p, count, reward = snapshot
-        stats = cast(Any, self.policy).obs_normalizer.statistics
-        stats.mean[...], stats.p[...], stats._count[0] = mean, p, count
-        if reward is not None and self.reward_scaler is not None:
-            rms = self.reward_scaler.ret_rms
-            rms._count[0], rms.mean[()], rms.p[()] = reward[0], reward[1], reward[2]
-            self.reward_scaler.returns[:] = reward[3]
 
     def _record_step_statistics(self) -> None:
         """Write the means of the per-update statistics (subclasses add their own keys)."""
@@ -697,6 +677,42 @@ class StreamAlgorithm(BaseAlgorithm):
             if model.seed is not None:
                 model.set_random_seed(model.seed)  # seeds the new env too, as SB3's load does
         return model
+
+
+class _StatisticsUndo:
+    """
+    The observation and reward statistics as they were before an environment step (copied into preallocated
+    arrays, once per step), to put them back when that step's update diverges.
+
+    :param stats: the policy's observation statistics
+    :param scaler: the reward scaler (``None``: no reward scaling)
+    """
+
+    def __init__(self, stats: Any, scaler: RewardScaler | None) -> None:
+        self.stats, self.scaler = stats, scaler
+        self.mean, self.p = np.empty_like(stats.mean), np.empty_like(stats.p)
+        self.count = 0
+        self.reward: tuple[Any, ...] = ()
+        self.saved = False
+
+    def save(self) -> None:
+        stats = self.stats
+        np.copyto(self.mean, stats.mean)
+        np.copyto(self.p, stats.p)
+        self.count = stats._count[0]
+        scaler = self.scaler
+        if scaler is not None:
+            rms = scaler.ret_rms
+            self.reward = (rms._count[0], float(rms.mean), float(rms.p), scaler.returns.copy())
+        self.saved = True
+
+    def restore(self) -> None:
+        stats = self.stats
+        stats.mean[...], stats.p[...], stats._count[0] = self.mean, self.p, self.count
+        if self.scaler is not None:
+            rms = self.scaler.ret_rms
+            rms._count[0], rms.mean[()], rms.p[()], self.scaler.returns[:] = self.reward
+        self.saved = False
 
 
 def sign(x: float) -> float:

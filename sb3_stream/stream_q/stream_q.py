@@ -218,12 +218,12 @@ class StreamQ(StreamAlgorithm):
         :return: the action and whether it is non-greedy (differs from the greedy action)
         """
         self.exploration_rate = self.exploration_schedule(self._current_progress_remaining)
-        if not math.isfinite(float(q_values.sum())):  # argmax would silently pick action 0
+        greedy = int(np.argmax(q_values))  # first maximal index: ties → lowest action
+        if not math.isfinite(q_values[greedy]):  # (argmax points at a NaN or +inf when there is one)
             raise DivergenceError(
                 f"{type(self).__name__} diverged at step {self.num_timesteps}: q̂(S, ·) = {q_values!r} is not finite; "
                 "the last update left weights whose outputs are NaN / Inf"
             )
-        greedy = int(np.argmax(q_values))  # first maximal index: ties → lowest action
         if self.rng.random() < self.exploration_rate:
             action = int(self.rng.integers(self._n_actions))
             return action, action != greedy
