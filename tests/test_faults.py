@@ -273,7 +273,7 @@ def test_a_damaged_checkpoint_is_set_aside_and_the_run_resumes_from_the_previous
     run_dir = run.run_dir(tmp_path)
     assert execute_run(run.to_dict(), str(tmp_path))["status"] == "done"
     checkpoints = sorted(p.name for p in (run_dir / "checkpoints").iterdir())
-    assert checkpoints == ["step_400", "step_600"]  # the two newest are kept
+    assert len(checkpoints) == 2 and all(name.startswith("step_") for name in checkpoints)  # the two newest
     for n_damaged, damage in enumerate(("zip", "state"), start=1):
         # an interrupted run whose newest checkpoint got damaged
         (run_dir / DONE_FILE).unlink()
@@ -294,30 +294,98 @@ def test_a_damaged_checkpoint_is_set_aside_and_the_run_resumes_from_the_previous
         _check_consistent(run_dir, 600)
 
 
+def _episodes_and_weights(run: Any, results: Path) -> tuple[np.ndarray, list[torch.Tensor]]:
+    """What must not differ between two runs of one spec: episodes (timesteps, r, l) and the final weights."""
+    from sb3_stream.experiments.callbacks import EPISODES_FILE
+    from sb3_stream.experiments.sweep import MODEL_FILE
+    from sb3_stream.zoo import install
+
+    install()
+    from rl_zoo3.utils import ALGOS
+
+    run_dir = run.run_dir(results)
+    episodes = np.loadtxt(run_dir / EPISODES_FILE, delimiter=",", skiprows=1, ndmin=2)[:, :3]
+    model = ALGOS[run.algo].load(run_dir / MODEL_FILE)
+    return episodes, [t.clone() for t in model.policy.state_dict().values()]
+
+
+_KILLED_RUN = textwrap.dedent(
+    """
+    import json, sys
+    from sb3_stream.experiments.sweep import execute_run
+    print("start", flush=True)
+    print(json.dumps(execute_run(json.loads(sys.argv[1]), sys.argv[2])), flush=True)
+    """
+)
+
+EXACT_RESUME = {
+    "classic_control": ("stream_q", "CartPole-v1", {"backend": "autograd"}),
+    "mujoco": ("stream_ac", "InvertedPendulum-v4", {}),
+    "minatar": ("stream_q", "MinAtar/Breakout-v1", {}),
+}
+
+
 @pytest.mark.slow
-def test_killed_runs_lose_and_mix_nothing(tmp_path: Path) -> None:
-    """SIGKILL a run at random points (four times), then let it finish: one consistent result."""
+@pytest.mark.parametrize("case", list(EXACT_RESUME))
+def test_a_killed_and_resumed_run_equals_an_uninterrupted_one(case: str, tmp_path: Path) -> None:
+    """SIGKILL right after the first checkpoint, then resume: the same episodes and final weights."""
     import json
 
-    run = _one_run({**RUN_GRID, "n_timesteps": 12_000, "checkpoint_freq": 1000})
-    script = textwrap.dedent(
-        f"""
-        import json, sys
-        from sb3_stream.experiments.sweep import execute_run
-        print("start", flush=True)
-        print(json.dumps(execute_run(json.loads(sys.argv[1]), {str(tmp_path)!r})), flush=True)
-        """
+    from sb3_stream.experiments.sweep import STDOUT_FILE, execute_run
+
+    algo, env_id, hyperparams = EXACT_RESUME[case]
+    if case == "minatar":
+        pytest.importorskip("minatar")
+    grid = {**RUN_GRID, "envs": [env_id], "n_timesteps": 3000, "checkpoint_freq": 1000}
+    run = _one_run({**grid, "configs": {algo: {"hyperparams": hyperparams}}})
+    assert execute_run(run.to_dict(), str(tmp_path / "uninterrupted"))["status"] == "done"
+
+    resumed = tmp_path / "resumed"
+    checkpoints = run.run_dir(resumed) / "checkpoints"
+    process = subprocess.Popen(
+        [sys.executable, "-c", _KILLED_RUN, json.dumps(run.to_dict()), str(resumed)], stdout=subprocess.PIPE
     )
+    deadline = time.time() + 120
+    while not list(checkpoints.glob("step_*")) and process.poll() is None and time.time() < deadline:
+        time.sleep(0.02)
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    assert execute_run(run.to_dict(), str(resumed))["status"] == "done"
+    assert "continues exactly" in (run.run_dir(resumed) / STDOUT_FILE).read_text()
+
+    episodes, weights = _episodes_and_weights(run, tmp_path / "uninterrupted")
+    episodes_resumed, weights_resumed = _episodes_and_weights(run, resumed)
+    np.testing.assert_array_equal(episodes_resumed, episodes)
+    for a, b in zip(weights_resumed, weights, strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+@pytest.mark.slow
+def test_killed_runs_lose_and_mix_nothing(tmp_path: Path) -> None:
+    """SIGKILL a run at random points (four times), then let it finish: the uninterrupted run's result."""
+    import json
+
+    from sb3_stream.experiments.sweep import execute_run
+
+    run = _one_run({**RUN_GRID, "n_timesteps": 12_000, "checkpoint_freq": 1000})
+    assert execute_run(run.to_dict(), str(tmp_path / "uninterrupted"))["status"] == "done"
+    results = tmp_path / "killed"
     rng = np.random.default_rng(1)
     for _ in range(4):
-        process = subprocess.Popen([sys.executable, "-c", script, json.dumps(run.to_dict())], stdout=subprocess.PIPE)
+        command = [sys.executable, "-c", _KILLED_RUN, json.dumps(run.to_dict()), str(results)]
+        process = subprocess.Popen(command, stdout=subprocess.PIPE)
         assert process.stdout is not None and process.stdout.readline().strip() == b"start"
         time.sleep(float(rng.uniform(1.0, 4.0)))  # from start-up to mid-training (a few seconds in all)
         process.send_signal(signal.SIGKILL)
         process.wait()
-    process = subprocess.Popen([sys.executable, "-c", script, json.dumps(run.to_dict())], stdout=subprocess.PIPE)
-    assert json.loads(process.communicate()[0].decode().splitlines()[-1])["status"] == "done"
-    _check_consistent(run.run_dir(tmp_path), 12_000)
+    outcome = execute_run(run.to_dict(), str(results))
+    assert outcome["status"] in ("done", "skipped")  # (one of the killed attempts may have finished it)
+    _check_consistent(run.run_dir(results), 12_000)
+    episodes, weights = _episodes_and_weights(run, tmp_path / "uninterrupted")
+    episodes_killed, weights_killed = _episodes_and_weights(run, results)
+    np.testing.assert_array_equal(episodes_killed, episodes)
+    for a, b in zip(weights_killed, weights, strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
 
 
 # ---------------------------------------------------------------------------------------------- divergence

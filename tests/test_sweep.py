@@ -132,8 +132,8 @@ def test_interrupted_run_resumes_from_its_last_checkpoint(
     run_dir = spec.run_dir(tmp_path)
     original = RunCheckpoint.save
 
-    def save_then_stop(self: RunCheckpoint) -> Path:
-        folder = original(self)
+    def save_then_stop(self: RunCheckpoint, *args: Any) -> Path:
+        folder = original(self, *args)
         if self.model.num_timesteps >= 200:
             raise KeyboardInterrupt  # like a killed worker: no DONE, no error file
         return folder
@@ -144,12 +144,17 @@ def test_interrupted_run_resumes_from_its_last_checkpoint(
     monkeypatch.setattr(RunCheckpoint, "save", original)
     assert run_status(run_dir) == "interrupted"
     checkpoint = latest_checkpoint(run_dir)
-    assert checkpoint is not None and checkpoint[1]["timesteps"] == 200
+    assert checkpoint is not None
+    saved_at = checkpoint[1]["timesteps"]
+    # a stream algorithm's checkpoint waits for the first episode end (an exact resume point); DQN's does not
+    assert saved_at == 200 if algo == "dqn1" else 200 <= saved_at < 300
     before = (run_dir / EPISODES_FILE).read_text().splitlines()[: checkpoint[1]["episodes"] + 1]
 
     summary = run_sweep([spec], tmp_path, log=lambda line: None, poll_seconds=2.0)
     assert summary.done == [spec.key]
-    assert "Resuming" in (run_dir / "stdout.log").read_text() and "(200 steps)" in (run_dir / "stdout.log").read_text()
+    log = (run_dir / "stdout.log").read_text()
+    assert "Resuming" in log and f"({saved_at} steps)" in log
+    assert ("continues exactly" in log) is (algo == "stream_q")
     assert json.loads((run_dir / DONE_FILE).read_text())["timesteps"] == 400
     after = (run_dir / EPISODES_FILE).read_text().splitlines()
     assert after[: len(before)] == before  # the logged episodes up to the checkpoint are kept as they were

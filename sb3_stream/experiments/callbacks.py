@@ -10,14 +10,18 @@ import uuid
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_stream.common.utils import atomic_write_text
+from sb3_stream.common.vec_env import StreamVecEnv, rng_state, set_rng_state
 
 EPISODES_FILE = "episodes.csv"
 EPISODES_HEADER = "timesteps,r,l,t\n"
 CHECKPOINT_DIR = "checkpoints"
 CHECKPOINT_STATE = "state.json"
+#: the first observation of the episode under way at an exact checkpoint
+LAST_OBS_FILE = "last_obs.npy"
 
 
 class EpisodeRecorder(BaseCallback):
@@ -119,13 +123,43 @@ class RunCheckpoint(BaseCallback):
         self._next = (self.model.num_timesteps // self.save_freq + 1) * self.save_freq
 
     def _on_step(self) -> bool:
-        if self.model.num_timesteps >= self._next:
-            self.save()
-            self._next = (self.model.num_timesteps // self.save_freq + 1) * self.save_freq
+        steps = self.model.num_timesteps
+        if steps >= self._next:
+            env_rng = self._episode_start_rng()
+            # a stream algorithm's checkpoint waits for an episode end (at most one more period), where the
+            # next episode's reset can be redone exactly: the resumed run then continues the same episode stream
+            if env_rng is not None or not self._can_wait() or steps >= self._next + self.save_freq:
+                self.save(env_rng)
+                self._next = (steps // self.save_freq + 1) * self.save_freq
         return True
 
-    def save(self) -> Path:
-        """Write a checkpoint of the current state and delete the older ones."""
+    def _stream_vec_env(self) -> StreamVecEnv | None:
+        from sb3_stream.common.base import StreamAlgorithm
+
+        if not isinstance(self.model, StreamAlgorithm):
+            return None
+        env = self.model.get_env()
+        base = env.unwrapped if env is not None else None
+        return base if isinstance(base, StreamVecEnv) and base.num_envs == 1 else None
+
+    def _can_wait(self) -> bool:
+        base = self._stream_vec_env()
+        return base is not None and rng_state(base.envs[0]) is not None
+
+    def _episode_start_rng(self) -> dict[str, Any] | None:
+        """The env generator's state before the reset that this step's episode end just made, else ``None``."""
+        dones = self.locals.get("dones")
+        if dones is None or not bool(dones[0]):
+            return None
+        base = self._stream_vec_env()
+        return None if base is None else base.pre_reset_rng[0]
+
+    def save(self, env_rng: dict[str, Any] | None = None) -> Path:
+        """
+        Write a checkpoint of the current state and delete the older ones. With ``env_rng`` (at an episode end
+        of a stream algorithm) it also holds the env generator's state before the reset that started the
+        current episode and that episode's first observation (``last_obs.npy``).
+        """
         steps = int(self.model.num_timesteps)
         final = self.root / f"step_{steps}"
         tmp = self.root / f".step_{steps}.tmp"
@@ -137,7 +171,10 @@ class RunCheckpoint(BaseCallback):
             vec_normalize.save(str(tmp / "vecnormalize.pkl"))
         if self.save_replay_buffer and getattr(self.model, "replay_buffer", None) is not None:
             self.model.save_replay_buffer(tmp / "replay_buffer.pkl")  # type: ignore[attr-defined]
-        state = {"timesteps": steps, "episodes": self.recorder.n_rows, "elapsed": self.recorder.elapsed}
+        state: dict[str, Any] = {"timesteps": steps, "episodes": self.recorder.n_rows, "elapsed": self.recorder.elapsed}
+        if env_rng is not None:
+            state["env_rng"] = env_rng
+            np.save(tmp / LAST_OBS_FILE, np.asarray(self.model._last_obs))
         (tmp / CHECKPOINT_STATE).write_text(json.dumps(state))
         shutil.rmtree(final, ignore_errors=True)
         os.replace(tmp, final)
@@ -194,6 +231,43 @@ def checkpoint_problem(folder: str | Path) -> str | None:
         except Exception as error:  # anything unpickling can raise on a damaged file
             return f"{path}: {type(error).__name__}: {error}"
     return None
+
+
+def continue_episode_stream(model: Any, folder: Path, state: dict[str, Any]) -> bool:
+    """
+    After loading the checkpoint in ``folder`` into ``model`` (with a fresh env): redo the reset that started
+    the checkpoint's current episode (the env generator put back in its state before that reset) and, if the
+    env gives the same first observation, continue from it exactly as the uninterrupted run did (observation,
+    normalized input, reward trace). Returns whether it did; if not (the env's randomness is not only its
+    ``np_random``, or no state was saved), the run goes on with a new episode and the log says so.
+    """
+    base = getattr(model.get_env(), "unwrapped", None)
+    saved_obs = folder / LAST_OBS_FILE
+    if "env_rng" not in state or not saved_obs.is_file():
+        print("Resume: this checkpoint holds no episode-start state: the run continues with a new episode")
+        return False
+    if not isinstance(base, StreamVecEnv) or base.num_envs != 1:
+        print("Resume: the env is not a single StreamVecEnv: the run continues with a new episode")
+        return False
+    scaler = getattr(model, "reward_scaler", None)
+    returns = None if scaler is None else scaler.returns.copy()  # (the env reset below zeroes the trace)
+    set_rng_state(base.envs[0], state["env_rng"])
+    base._seeds = [None] * base.num_envs  # (a pending seed would re-seed the generator at this reset)
+    obs = model.get_env().reset()
+    expected = np.load(saved_obs)
+    if obs.shape != expected.shape or not np.array_equal(obs, expected):
+        print(
+            "Resume: the env's reset could not be redone exactly (its randomness is not only its np_random): "
+            "the run continues with a new episode, and differs from an uninterrupted one from here on"
+        )
+        model._last_obs = None
+        return False
+    model._last_obs = obs
+    model._last_episode_starts = np.ones((1,), dtype=bool)
+    if scaler is not None and returns is not None:
+        scaler.returns[:] = returns
+    print(f"Resume: the episode stream continues exactly from step {state['timesteps']}")
+    return True
 
 
 def latest_checkpoint(run_dir: str | Path) -> tuple[Path, dict[str, Any]] | None:

@@ -62,7 +62,7 @@ from typing import Any
 
 import yaml
 
-from sb3_stream.common.utils import atomic_write_text
+from sb3_stream.common.utils import atomic_write, atomic_write_text
 
 DONE_FILE = "DONE"
 ERROR_FILE = "error.txt"
@@ -359,7 +359,13 @@ def _make_callbacks(run_dir: Path, spec: RunSpec, recorder: Any) -> list[Any]:
 def _train(spec: RunSpec, run_dir: Path, command: str) -> dict[str, Any]:
     """Build (or resume) and train one run; returns what the ``DONE`` marker records."""
     from sb3_stream.common.utils import check_finite_parameters
-    from sb3_stream.experiments.callbacks import EPISODES_FILE, EpisodeRecorder, latest_checkpoint, truncate_rows
+    from sb3_stream.experiments.callbacks import (
+        EPISODES_FILE,
+        EpisodeRecorder,
+        continue_episode_stream,
+        latest_checkpoint,
+        truncate_rows,
+    )
     from sb3_stream.zoo import ensure_env_registered, install
     from sb3_stream.zoo.manager import make_manager
 
@@ -407,6 +413,8 @@ def _train(spec: RunSpec, run_dir: Path, command: str) -> dict[str, Any]:
     results = manager.setup_experiment()
     assert results is not None
     model, _ = results
+    if checkpoint is not None:
+        continue_episode_stream(model, *checkpoint)
     atomic_write_text(run_dir / "command.txt", command)
     recorder = EpisodeRecorder(episodes, time_offset=time_offset)
     callbacks = [*manager.callbacks, *_make_callbacks(run_dir, spec, recorder)]
@@ -421,10 +429,10 @@ def _train(spec: RunSpec, run_dir: Path, command: str) -> dict[str, Any]:
                 reset_num_timesteps=checkpoint is None,
             )
         check_finite_parameters(model.policy)
-        model.save(run_dir / MODEL_FILE)
+        atomic_write(run_dir / MODEL_FILE, model.save)  # (the SB3 baselines' save is not atomic by itself)
         vec_normalize = model.get_vec_normalize_env()
         if vec_normalize is not None:
-            vec_normalize.save(str(run_dir / VECNORMALIZE_FILE))
+            atomic_write(run_dir / VECNORMALIZE_FILE, lambda tmp: vec_normalize.save(str(tmp)))
     finally:
         with contextlib.suppress(Exception):
             if model.env is not None:

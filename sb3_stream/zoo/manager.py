@@ -34,9 +34,10 @@ from typing import Any
 from rl_zoo3.exp_manager import ExperimentManager
 from rl_zoo3.utils import ALGOS
 from stable_baselines3.common.utils import ConstantSchedule
-from stable_baselines3.common.vec_env import VecEnv, VecNormalize
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
 
 from sb3_stream.common.normalize import VecTimeFeature, find_time_feature, time_limit_of
+from sb3_stream.common.vec_env import StreamVecEnv
 from sb3_stream.zoo.registry import default_config_file, is_stream_algo, policy_kwargs_namespace
 
 #: keys of a ``normalize: "dict(...)"`` entry for a stream algorithm, and the switch each one sets
@@ -71,6 +72,8 @@ class StreamExperimentManager(ExperimentManager):
             kwargs["config"] = default_config_file(algo)
         super().__init__(args, algo, env_id, log_folder, *pos, **kwargs)
         self.is_stream = is_stream_algo(algo)
+        if self.is_stream and self.vec_env_class is DummyVecEnv:
+            self.vec_env_class = StreamVecEnv  # the same results, leaner, and it records what exact resumes need
         self.vecnormalize_path: str | None = None
         self.replay_buffer_path: str | None = None
         self.resume_monitor = False
