@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import copy
 from typing import Any
 
 import numpy as np
@@ -13,20 +12,27 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepR
 
 def rng_state(env: Any) -> dict[str, Any] | None:
     """
-    A JSON-able copy of the state of the env's own random generators, or ``None`` when it has none that this
-    knows: gymnasium's ``env.unwrapped.np_random`` (MuJoCo, classic control, ...) and MinAtar's
-    ``env.unwrapped.game.random`` (a ``RandomState`` that drives its resets and its dynamics).
+    A copy of the state of the env's own random generators, or ``None`` when it has none that this knows:
+    gymnasium's ``env.unwrapped.np_random`` (MuJoCo, classic control, ...) and MinAtar's
+    ``env.unwrapped.game.random`` (a ``RandomState`` that drives its resets and its dynamics). Cheap (it is
+    taken at every episode end); its arrays become lists in JSON (``json.dumps(..., default=to_list)``).
     """
     unwrapped = getattr(env, "unwrapped", env)
     state: dict[str, Any] = {}
     generator = getattr(unwrapped, "_np_random", None)
     if isinstance(generator, np.random.Generator):
-        state["np_random"] = copy.deepcopy(generator.bit_generator.state)
+        state["np_random"] = generator.bit_generator.state  # (a new dict at every call)
     game_random = getattr(getattr(unwrapped, "game", None), "random", None)
     if isinstance(game_random, np.random.RandomState):
-        legacy = game_random.get_state(legacy=False)
-        state["game_random"] = {**legacy, "state": {**legacy["state"], "key": legacy["state"]["key"].tolist()}}
+        state["game_random"] = game_random.get_state(legacy=False)  # (with a copy of the key array)
     return state or None
+
+
+def to_list(value: Any) -> Any:
+    """``json.dumps`` default for the arrays in :func:`rng_state`."""
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    raise TypeError(f"{type(value).__name__} is not JSON serializable")
 
 
 def set_rng_state(env: Any, state: dict[str, Any]) -> None:

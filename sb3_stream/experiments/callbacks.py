@@ -14,7 +14,7 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_stream.common.utils import atomic_write_text
-from sb3_stream.common.vec_env import StreamVecEnv, rng_state, set_rng_state
+from sb3_stream.common.vec_env import StreamVecEnv, rng_state, set_rng_state, to_list
 
 EPISODES_FILE = "episodes.csv"
 EPISODES_HEADER = "timesteps,r,l,t\n"
@@ -175,7 +175,7 @@ class RunCheckpoint(BaseCallback):
         if env_rng is not None:
             state["env_rng"] = env_rng
             np.save(tmp / LAST_OBS_FILE, np.asarray(self.model._last_obs))
-        (tmp / CHECKPOINT_STATE).write_text(json.dumps(state))
+        (tmp / CHECKPOINT_STATE).write_text(json.dumps(state, default=to_list))
         shutil.rmtree(final, ignore_errors=True)
         os.replace(tmp, final)
         for old in sorted(self.root.glob("step_*"), key=_checkpoint_step, reverse=True)[self.keep :]:
