@@ -67,12 +67,15 @@ def _welford_normalize_py(
     out: np.ndarray,
 ) -> int:
     """
-    One flat observation through Algorithm 6, in place: update ``mean``/``p`` with ``x`` (if ``training``),
-    write ``(x − μ)/√(σ² + ε)`` (or ``x``) into ``out[:x.size]``. Returns the new count, or −1 (nothing
-    changed) if ``x`` is not finite.
+    One flat observation through Algorithm 6, in place: update ``mean``/``p`` with ``x[:mean.size]`` (if
+    ``training``), write ``(x − μ)/√(σ² + ε)`` (or ``x``) into ``out[:mean.size]`` and the entries of ``x`` past
+    the statistics (a time feature) unchanged after them. Returns the new count, or −1 (nothing changed) if
+    ``x`` is not finite.
     """
     if x.dtype.kind == "f" and not np.isfinite(x).all():
         return -1
+    out[mean.size : x.size] = x[mean.size :]
+    x = x[: mean.size]
     if training:
         count += 1
         diff = x - mean
@@ -96,10 +99,12 @@ def _compile_welford_kernel() -> Any:
 
     @numba.njit(cache=True, nogil=True)
     def welford_normalize(x, mean, p, count, training, normalize, eps, out):  # pragma: no cover - compiled
-        n = x.size
-        for i in range(n):
+        n = mean.size
+        for i in range(x.size):
             if not np.isfinite(x[i]):
                 return -1
+        for i in range(n, x.size):  # entries past the statistics (a time feature) are passed through
+            out[i] = x[i]
         if training:
             count += 1
         for i in range(n):
@@ -322,13 +327,16 @@ class ObservationNormalizer(nn.Module):
         :raises NonFiniteInputError: ``obs`` holds NaN / Inf (the statistics are untouched)
         """
         out = np.empty(obs.shape, dtype=np.float32)
-        x, flat_out = obs[0], out.reshape(-1)
-        if self.time_feature:
-            flat_out[self.n_stats :] = x[self.n_stats :]
-            x = x[: self.n_stats]
-        elif x.ndim != 1:
+        x = obs[0]
+        if x.ndim != 1:
             x = x.reshape(-1)
-        _, mean, p, count = self._storage()
+        views = self._views
+        if views is None or views[0] is not self._buffers["mean"]:  # (buffers are replaced together)
+            self._storage()
+            views = self._views
+            assert views is not None
+        mean, p, count = views[4], views[5], views[6]
+        flat_out = out.reshape(-1)  # (the kernel copies the time feature, past the statistics)
         enabled = self.enabled
         # the kernel of WelfordMeanVar.normalize_one, called directly on the buffers (once per env step)
         new_count = welford_kernel()(x, mean, p, int(count[0]), enabled, enabled, self.epsilon, flat_out)
@@ -481,6 +489,20 @@ class VecTimeFeature(VecEnvWrapper):
         return self._process(*self.venv.step(actions))
 
     def _process(self, obs: Any, rewards: np.ndarray, dones: np.ndarray, infos: list[dict]) -> VecEnvStepReturn:
+        if self.num_envs == 1:  # the stream algorithms' case: Python scalars only
+            elapsed_0 = int(self._elapsed[0]) + 1
+            if dones[0]:
+                terminal = infos[0].get("terminal_observation")
+                if terminal is not None:
+                    infos[0]["terminal_observation"] = _with_time_feature(
+                        terminal, elapsed_0, self.max_episode_steps, self._dtype
+                    )
+                elapsed_0 = 0
+            self._elapsed[0] = elapsed_0
+            out = np.empty((1, obs.shape[1] + 1), dtype=self._dtype)
+            out[0, :-1] = obs[0]
+            out[0, -1] = elapsed_0 / self.max_episode_steps - 0.5
+            return out, rewards, dones, infos
         elapsed = self._elapsed
         elapsed += 1
         for i in range(self.num_envs):
@@ -533,7 +555,7 @@ class RewardScaler:
             returns[i] = u
             if training:
                 ret_rms.update_one(u)
-        count = ret_rms.count
+        count = int(ret_rms._count[0])
         var = float(ret_rms.p) / (count - 1) if count >= 2 else 1.0
         return np.asarray(rewards * (1.0 / math.sqrt(var + self.epsilon)), dtype=np.float32)
 
