@@ -33,12 +33,13 @@ def main() -> None:
         model = StreamAC("MlpPolicy", env_id, time_feature=time_feature, seed=args.seed)
         model.learn(steps)
         training = float(np.mean([ep["r"] for ep in model.ep_info_buffer][-10:]))
-        wrapped, _ = evaluate_policy(model, model.wrap_eval_env(env_id), n_eval_episodes=args.episodes, deterministic=True)
+        episodes = args.episodes
+        wrapped, _ = evaluate_policy(model, model.wrap_eval_env(env_id), n_eval_episodes=episodes, deterministic=True)
         plain_env = TimeFeature(gym.make(env_id)) if model.uses_time_feature else gym.make(env_id)
-        plain, _ = evaluate_policy(model, plain_env, n_eval_episodes=args.episodes, deterministic=True)
+        plain, _ = evaluate_policy(model, plain_env, n_eval_episodes=episodes, deterministic=True)
         print(
-            f"{env_id}: {steps} steps, time feature {model.uses_time_feature}: last 10 training episodes {training:.1f}, "
-            f"wrap_eval_env {wrapped:.1f}, plain env {plain:.1f} ({time.time() - start:.0f} s)",
+            f"{env_id}: {steps} steps, time feature {model.uses_time_feature}: last 10 training episodes "
+            f"{training:.1f}, wrap_eval_env {wrapped:.1f}, plain env {plain:.1f} ({time.time() - start:.0f} s)",
             flush=True,
         )
 
