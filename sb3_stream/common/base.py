@@ -473,7 +473,8 @@ class StreamAlgorithm(BaseAlgorithm):
     def _raise_divergence(self, delta: float, trace_norm: float) -> None:
         raise DivergenceError(
             f"{type(self).__name__} diverged at step {self.num_timesteps}: TD error δ={delta!r}, trace L1 norm "
-            f"‖z‖₁={trace_norm!r} (inf: a new weight or trace would not be finite). Nothing of this step was "
+            f"‖z‖₁={trace_norm!r} (inf: a new weight or trace would not be finite, or a weight would pass 1e12). "
+            "Nothing of this step was "
             "written (weights, traces and normalization statistics are those before it), so the model can be saved "
             "and trained on with a smaller step size. Typical causes: a step size too large for the optimizer "
             "(e.g. Adam without ObGD), unnormalized inputs, or non-finite network outputs."

@@ -120,6 +120,10 @@ BAD_WEIGHTS = 3
 #: ``SAFE_SQRT`` (so that ``(δz)²`` cannot overflow the second moments)
 SAFE_MAX = 1.0e38
 SAFE_SQRT = 1.0e19
+#: the largest weight magnitude a step may reach: beyond it a step counts as a divergence. Stream-x weights are
+#: O(1); with |w| ≤ 1e12 a LayerNorm network's float32 pre-activations stay below 1e18 for inputs with
+#: ‖x‖₁ ≤ 1e6, so their variances (and the outputs) stay finite: the next forward pass cannot overflow
+SAFE_WEIGHT = 1.0e12
 
 #: layout of the float64 hyperparameter array of ac_update: γ, τ, then one block per network (actor at HP_A,
 #: critic at HP_C) of α, κ, γλ and, for Adaptive ObGD, β₂, ε, bias correction (1.0 / 0.0)
@@ -997,10 +1001,11 @@ def _safe_step(
 ) -> bool:
     """
     Whether the step ``w += coef·u`` (``|u_i| ≤ bound``) keeps every new trace, weight and second moment
-    finite: ``‖z‖₁ < SAFE_MAX``, ``|coef| < SAFE_MAX``, ``max|w| + |coef|·bound < SAFE_MAX`` (``info[wmax]``
-    bounds max|w|) and, for Adaptive ObGD, ``|δ|·‖z‖₁ < SAFE_SQRT``. Checked before anything is written.
+    finite, and the weights small enough for the next forward pass: ``‖z‖₁ < SAFE_MAX``, ``|coef| < SAFE_MAX``,
+    ``max|w| + |coef|·bound < SAFE_WEIGHT`` (``info[wmax]`` bounds max|w|) and, for Adaptive ObGD,
+    ``|δ|·‖z‖₁ < SAFE_SQRT``. Checked before anything is written.
     """
-    if not (znorm < SAFE_MAX and abs(coef) < SAFE_MAX and info[wmax] + abs(coef) * bound < SAFE_MAX):
+    if not (znorm < SAFE_MAX and abs(coef) < SAFE_MAX and info[wmax] + abs(coef) * bound < SAFE_WEIGHT):
         return False  # (coef itself is applied as a float32: inf·0 would write NaN)
     return not net[H_ADAPTIVE] or abs(delta) * znorm < SAFE_SQRT
 
