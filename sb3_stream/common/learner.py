@@ -54,7 +54,24 @@ class ValueUpdateInfo(NamedTuple):
     trace_norm: float
 
 
-class ACLearner(ABC):
+class Learner(ABC):
+    """What every learner has: the backend name and the divergence undo."""
+
+    #: short name of the implementation, logged at the start of training
+    backend: ClassVar[str]
+    #: set by the algorithm while nothing but the learner can write the weights (no callback in ``learn``)
+    weights_unobserved: bool = False
+
+    def undo_last_update(self) -> bool:
+        """
+        Put the weights and optimizer state back as they were before the last :meth:`update`, when that update
+        turned out to give non-finite outputs (seen at the next forward pass). ``False`` when this learner keeps
+        no copy (the fused kernels check before writing instead): nothing is changed then.
+        """
+        return False
+
+
+class ACLearner(Learner):
     """
     Per-step math of Stream AC(λ) (Algorithm 7) for one policy (actor π_θ and critic v̂_w).
 
@@ -64,15 +81,11 @@ class ACLearner(ABC):
     (shape ``(1,)``), clipped to ``n − 1``.
     """
 
-    #: short name of the implementation, logged at the start of training
-    backend: ClassVar[str]
     #: set by the algorithm while nothing can change the optimizer's group hyperparameters (no callback,
     #: constant step size): a learner may then keep the values it read at its first update
     fixed_hyperparameters: bool = False
     #: the learner sums the statistics of its updates itself (see :meth:`pop_statistics`)
     accumulates_statistics: ClassVar[bool] = False
-    #: set by the algorithm while nothing but the learner can write the weights (no callback in ``learn``)
-    weights_unobserved: bool = False
 
     @abstractmethod
     def act(self, obs: np.ndarray, noise: np.ndarray) -> np.ndarray:
@@ -118,14 +131,6 @@ class ACLearner(ABC):
         norm, a new weight or trace; the report then holds a non-finite δ or trace norm (the caller raises).
         """
 
-    def undo_last_update(self) -> bool:
-        """
-        Put the weights and optimizer state back as they were before the last :meth:`update`, when that update
-        turned out to give non-finite outputs (seen at the next forward pass). ``False`` when this learner keeps
-        no copy (the fused kernels check before writing instead): nothing is changed then.
-        """
-        return False
-
     def update_and_act(
         self,
         obs: np.ndarray,
@@ -168,15 +173,11 @@ class ACLearner(ABC):
         return False
 
 
-class ValueLearner(ABC):
+class ValueLearner(Learner):
     """
     Per-step math of the value-based stream-x algorithms (Q(λ), SARSA(λ), TD(λ)) for one network
     ``q̂(S, ·)`` with ``n`` outputs (``n = 1`` for a state-value function).
     """
-
-    backend: ClassVar[str]
-    #: set by the algorithm while nothing but the learner can write the weights (no callback in ``learn``)
-    weights_unobserved: bool = False
 
     @abstractmethod
     def values(self, obs: np.ndarray) -> np.ndarray:
@@ -191,11 +192,3 @@ class ValueLearner(ABC):
         Writes nothing (weights, traces, optimizer state) when the result would not be finite: δ, the trace
         norm, a new weight or trace; the report then holds a non-finite δ or trace norm (the caller raises).
         """
-
-    def undo_last_update(self) -> bool:
-        """
-        Put the weights and optimizer state back as they were before the last :meth:`update`, when that update
-        turned out to give non-finite outputs (seen at the next forward pass). ``False`` when this learner keeps
-        no copy (the fused kernels check before writing instead): nothing is changed then.
-        """
-        return False
