@@ -693,7 +693,8 @@ class _StatisticsUndo:
         self.stats, self.scaler = stats, scaler
         self.mean, self.p = np.empty_like(stats.mean), np.empty_like(stats.p)
         self.count = 0
-        self.reward: tuple[Any, ...] = ()
+        #: the reward statistics and return traces (count, mean, p, u per env)
+        self.reward = np.empty(3 + (0 if scaler is None else len(scaler.returns)), dtype=np.float64)
         self.saved = False
 
     def save(self) -> None:
@@ -703,16 +704,19 @@ class _StatisticsUndo:
         self.count = stats._count[0]
         scaler = self.scaler
         if scaler is not None:
-            rms = scaler.ret_rms
-            self.reward = (rms._count[0], float(rms.mean), float(rms.p), scaler.returns.copy())
+            rms, reward = scaler.ret_rms, self.reward
+            reward[0], reward[1], reward[2] = rms._count[0], rms.mean, rms.p
+            reward[3:] = scaler.returns
         self.saved = True
 
     def restore(self) -> None:
         stats = self.stats
         stats.mean[...], stats.p[...], stats._count[0] = self.mean, self.p, self.count
-        if self.scaler is not None:
-            rms = self.scaler.ret_rms
-            rms._count[0], rms.mean[()], rms.p[()], self.scaler.returns[:] = self.reward
+        scaler = self.scaler
+        if scaler is not None:
+            rms, reward = scaler.ret_rms, self.reward
+            rms._count[0], rms.mean[()], rms.p[()] = int(reward[0]), reward[1], reward[2]
+            scaler.returns[:] = reward[3:]
         self.saved = False
 
 
