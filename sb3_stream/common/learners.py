@@ -17,6 +17,17 @@ from torch import nn
 from sb3_stream.common.learner import ValueLearner, ValueUpdateInfo
 
 
+def all_finite(tensors: list[torch.Tensor]) -> bool:
+    """
+    Whether every entry of ``tensors`` is finite: one sum per tensor (NaN / Inf propagate; ~20× faster on the CPU
+    than ``torch.isfinite(t).all()``). A sum overflows only with entries beyond ~1e34, a divergence too.
+    """
+    if not tensors:
+        return True
+    with torch.no_grad():
+        return math.isfinite(float(torch.stack([t.detach().sum() for t in tensors]).double().sum()))
+
+
 class StepGuard:
     """
     Undo for one optimizer step whose result is not finite (the autograd learners): :meth:`save` copies the
@@ -29,32 +40,54 @@ class StepGuard:
     def __init__(self, optimizer: torch.optim.Optimizer) -> None:
         self.optimizer = optimizer
         self.params = [p for group in optimizer.param_groups for p in group["params"]]
-        self._weights: list[torch.Tensor] = []
-        self._state: list[dict[str, Any]] = []
+        #: the tensors copied by the last save (weights, then state tensors at ``_keys``) and their copies
+        self._sources: list[torch.Tensor] = []
+        self._copies: list[torch.Tensor] = []
+        self._keys: list[tuple[torch.Tensor, str]] = []
+        self._values: dict[tuple[int, str], Any] = {}
         self.saved = False
 
-    def save(self) -> None:
+    def _tensors(self) -> tuple[list[torch.Tensor], list[tuple[torch.Tensor, str]]]:
         state = self.optimizer.state
-        self._weights = [p.detach().clone() for p in self.params]
-        self._state = [
-            {key: value.clone() if torch.is_tensor(value) else value for key, value in state[p].items()}
-            for p in self.params
-        ]
+        keys = [(p, key) for p in self.params for key, value in state[p].items() if torch.is_tensor(value)]
+        return [*self.params, *(state[p][key] for p, key in keys)], keys
+
+    @torch.no_grad()
+    def save(self) -> None:
+        """Copy the weights and the optimizer state (into buffers kept from one step to the next)."""
+        sources, keys = self._tensors()
+        if len(sources) != len(self._sources) or any(a is not b for a, b in zip(sources, self._sources, strict=True)):
+            self._copies = [torch.empty_like(t) for t in sources]
+        self._sources, self._keys = sources, keys
+        torch._foreach_copy_(self._copies, [t.detach() for t in sources])
+        state = self.optimizer.state
+        self._values = {
+            (id(p), key): value for p in self.params for key, value in state[p].items() if not torch.is_tensor(value)
+        }
         self.saved = True
 
     def finite(self) -> bool:
-        state = self.optimizer.state
-        tensors = [*self.params, *(v for p in self.params for v in state[p].values() if torch.is_tensor(v))]
-        return all(bool(torch.isfinite(t).all()) for t in tensors)
+        return all_finite(self._tensors()[0])
 
     @torch.no_grad()
     def restore(self) -> bool:
         """Put back the copies of the last :meth:`save` (once); ``False`` when there are none."""
         if not self.saved:
             return False
-        for p, saved, saved_state in zip(self.params, self._weights, self._state, strict=True):
+        n = len(self.params)
+        for p, saved in zip(self.params, self._copies[:n], strict=True):
             p.copy_(saved)
-            self.optimizer.state[p] = saved_state
+        state = self.optimizer.state
+        tensor_keys = {(id(p), key) for p, key in self._keys}
+        for p in self.params:
+            for key in [k for k in state[p] if (id(p), k) not in tensor_keys and (id(p), k) not in self._values]:
+                del state[p][key]  # created by the undone step
+        for (p, key), saved in zip(self._keys, self._copies[n:], strict=True):
+            state[p][key] = saved.clone()
+        for p in self.params:
+            for key, value in self._values.items():
+                if key[0] == id(p):
+                    state[p][key[1]] = value
         self.saved = False
         return True
 

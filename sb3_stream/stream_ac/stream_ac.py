@@ -13,7 +13,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 
 from sb3_stream.common.base import StreamAlgorithm, sign
 from sb3_stream.common.learner import ACLearner, ACUpdateInfo
-from sb3_stream.common.learners import StepGuard, select_learner
+from sb3_stream.common.learners import StepGuard, all_finite, select_learner
 from sb3_stream.common.optim import StreamOptimizer
 from sb3_stream.common.utils import DivergenceError
 from sb3_stream.stream_ac.policies import CnnPolicy, MlpPolicy, StreamACPolicy
@@ -55,16 +55,26 @@ class AutogradACLearner(ACLearner):
         self.continuous = isinstance(policy.action_space, spaces.Box)
         self.device = policy.device
         self._guard = StepGuard(policy.optimizer)
+        #: (observation, weights version, π(·|S)) from the last update's output check, reused by act()
+        self._checked: tuple[np.ndarray, int, Any] | None = None
 
     def _tensor(self, obs: np.ndarray) -> torch.Tensor:
         return torch.as_tensor(obs, device=self.device)
 
+    def _weights_version(self) -> int:
+        return sum(p._version for p in self._guard.params)
+
     def act(self, obs: np.ndarray, noise: np.ndarray) -> np.ndarray:
         with torch.no_grad():
-            try:
-                dist: Any = self.policy.actor_distribution(self._tensor(obs)).distribution
-            except ValueError as error:  # torch's distribution check: the policy outputs are not finite
-                raise DivergenceError(f"The policy's outputs on the observation are not finite: {error}") from None
+            checked = self._checked
+            if checked is not None and checked[0] is obs and checked[1] == self._weights_version():
+                dist: Any = checked[2]  # computed by the last update's output check, with these weights
+            else:
+                try:
+                    dist = self.policy.actor_distribution(self._tensor(obs)).distribution
+                except ValueError as error:  # torch's distribution check: the policy outputs are not finite
+                    raise DivergenceError(f"The policy's outputs on the observation are not finite: {error}") from None
+            self._checked = None
             if self.continuous:
                 action = dist.mean[0] + dist.stddev[0] * torch.as_tensor(noise, dtype=dist.mean.dtype)
                 return action.cpu().numpy()
@@ -117,7 +127,10 @@ class AutogradACLearner(ACLearner):
         return self._guard.restore()
 
     def _outputs_finite(self, obs: np.ndarray | None) -> bool:
-        """Whether v̂ and π(·|S) with the new weights are finite on the next observation acted on."""
+        """
+        Whether v̂ and π(·|S) with the new weights are finite on the next observation acted on (the distribution
+        is kept for the next :meth:`act` on that observation, while the weights stay as they are).
+        """
         if obs is None:
             return True
         with torch.no_grad():
@@ -127,7 +140,10 @@ class AutogradACLearner(ACLearner):
             except ValueError:  # torch's distribution check on non-finite parameters
                 return False
             params = (dist.mean, dist.stddev) if self.continuous else (dist.probs,)
-            return all(bool(torch.isfinite(t).all()) for t in (*params, self.policy.critic_value(x)))
+            if not all_finite([*params, self.policy.critic_value(x)]):
+                return False
+        self._checked = (obs, self._weights_version(), dist)
+        return True
 
 
 class StreamAC(StreamAlgorithm):
