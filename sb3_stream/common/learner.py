@@ -1,23 +1,28 @@
 """
-The learner interface: the per-step math of the stream-x algorithms (forward passes, gradients into
-the eligibility traces, the ObGD step) behind two small classes, so that a fused kernel can replace
-the autograd reference without touching the algorithm classes.
+The learner interface: the per-step math of the stream-x algorithms (forward passes, gradients into the
+eligibility traces, the ObGD step) behind two small classes, so that a fused kernel can replace the
+autograd reference without touching the algorithms. ``common`` knows only this interface; the
+implementations are in :mod:`sb3_stream.learners` (autograd, and the choice of backend) and
+:mod:`sb3_stream.fused` (numba kernels).
 
 Contract shared by all learners:
 
 - A learner works on the parameters of an SB3 policy and on the traces kept in the policy's stream
-  optimizer (``optimizer.state[p]["eligibility_trace"]``); it updates them in place, so ``predict``,
-  ``save`` and ``load`` see every update. It is built at the start of ``learn()`` and rebuilt after a
-  load (``optimizer.load_state_dict`` replaces the trace tensors).
-- Observations are float32 arrays of shape ``(1, *obs_shape)`` as returned by the VecEnv.
-- A learner is deterministic: random draws are made by the algorithm and passed in, so two backends
-  fed the same draws choose the same actions.
+  optimizer (``optimizer.state[p]["eligibility_trace"]``), in place, so ``predict``, ``save`` and
+  ``load`` see every update. It is built at the start of ``learn()`` and reads the optimizer's group
+  hyperparameters (``lr``, ``kappa``, ...) at every update, so a step-size schedule or a user's change
+  applies at the next step.
+- Observations are float32 arrays of shape ``(1, *obs_shape)`` as the policy's networks see them (after
+  the observation normalization).
+- A learner is deterministic: the random draws of Stream AC come from an :class:`ActionDraws` the
+  algorithm owns and saves, so two backends given the same draws choose the same actions.
 - ``reset=True`` zeros the traces *after* the update of that step (episode end).
-- An implementation may reuse the forward pass of an earlier call on the *same array object* as long
-  as the weights did not change in between (the algorithms never modify observation arrays in place).
-  ``ACLearner.update`` is told the observation of the next ``act`` call, so that a learner can run
-  that forward pass with the new weights in the same call; ``ACLearner.update_and_act`` also samples
-  the next action from it (one call per step).
+- An update writes nothing (weights, traces, optimizer state) when its result would not be finite: δ, a
+  trace norm, a new weight or trace; its report then holds a non-finite δ or trace norm, and the algorithm
+  raises :class:`~sb3_stream.common.utils.DivergenceError`.
+- Every learner sums the statistics of its successful updates (:meth:`Learner.pop_statistics`), in the
+  float64 array :attr:`Learner.stats` laid out by the ``S_*`` indices below (the fused kernels add to it
+  directly).
 """
 
 from __future__ import annotations
@@ -27,9 +32,30 @@ from typing import ClassVar, NamedTuple
 
 import numpy as np
 
+#: layout of :attr:`Learner.stats`: the number of successful updates, then the sums of |δ|, the entropy,
+#: ``[α_eff < α]`` and ``α_eff / α`` of the actor (``A``) and of the critic or value network (``C``)
+S_COUNT, S_ABS_DELTA, S_ENTROPY, S_SCALED_A, S_SCALE_A, S_SCALED_C, S_SCALE_C = range(7)
+STATS_SIZE = 8
+
+#: the statistics of the actor-critic learners, logged as ``train/<name>`` (their means)
+AC_STATISTICS: dict[str, int] = {
+    "abs_td_error": S_ABS_DELTA,
+    "entropy": S_ENTROPY,
+    "actor_scaled_fraction": S_SCALED_A,
+    "actor_step_scale": S_SCALE_A,
+    "critic_scaled_fraction": S_SCALED_C,
+    "critic_step_scale": S_SCALE_C,
+}
+#: the statistics of the value learners
+VALUE_STATISTICS: dict[str, int] = {
+    "abs_td_error": S_ABS_DELTA,
+    "scaled_fraction": S_SCALED_C,
+    "step_scale": S_SCALE_C,
+}
+
 
 class ACUpdateInfo(NamedTuple):
-    """What one actor-critic update reports (for logging and divergence checks)."""
+    """What one actor-critic update reports (for divergence checks and tests)."""
 
     #: TD error δ = R + γ v̂(S′) − v̂(S)
     delta: float
@@ -54,83 +80,98 @@ class ValueUpdateInfo(NamedTuple):
     trace_norm: float
 
 
+class ActionDraws:
+    """
+    The standard draws of a stochastic policy's actions, the k-th row serving the k-th action: ε ~ N(0, I)
+    of shape ``(size,)`` for a Gaussian policy (``A = μ + σ·ε``), one u ~ U[0, 1) for a softmax policy (``A``
+    is the smallest index with ``u < Σ_{b≤a} π(b|S)``). Rows are taken from ``rng`` in blocks (the same
+    numbers, in the same order, as one call per action). The algorithm saves it with the model, so the draws
+    continue exactly after a save / load.
+
+    :param rng: the generator of the draws
+    :param size: numbers per action
+    :param gaussian: standard normal draws (else uniform)
+    :param block: actions drawn from ``rng`` at once
+    """
+
+    def __init__(self, rng: np.random.Generator, size: int, gaussian: bool, block: int = 256) -> None:
+        self.rng = rng
+        self.size = size
+        self.gaussian = gaussian
+        self.block_size = block
+        self._block = np.empty((0, size), dtype=np.float64)
+        self._index = 0
+
+    def peek(self) -> np.ndarray:
+        """The draws of the next action (a float64 row; the same until :meth:`advance`)."""
+        if self._index >= self._block.shape[0]:
+            shape = (self.block_size, self.size)
+            self._block = self.rng.standard_normal(shape) if self.gaussian else self.rng.random(shape)
+            self._index = 0
+        return self._block[self._index]
+
+    def advance(self) -> None:
+        """The action of :meth:`peek` was taken: move to the next row."""
+        self.peek()
+        self._index += 1
+
+
 class Learner(ABC):
-    """What every learner has: the backend name and the divergence undo."""
+    """What every learner has: its backend name, its statistics sums and the divergence undo."""
 
     #: short name of the implementation, logged at the start of training
     backend: ClassVar[str]
-    #: set by the algorithm while nothing but the learner can write the weights (no callback in ``learn``)
-    weights_unobserved: bool = False
+    #: ``train/<name>`` → index in :attr:`stats` of the statistics this learner sums
+    statistics: ClassVar[dict[str, int]]
+
+    def __init__(self) -> None:
+        #: sums over the successful updates since the last :meth:`pop_statistics` (layout ``S_*``)
+        self.stats = np.zeros(STATS_SIZE, dtype=np.float64)
+
+    def pop_statistics(self) -> tuple[int, dict[str, float]]:
+        """The number of successful updates since the last call and the sums of :attr:`statistics`; then zero."""
+        stats = self.stats.tolist()
+        self.stats[:] = 0.0
+        return int(stats[S_COUNT]), {name: stats[i] for name, i in self.statistics.items()}
 
     def undo_last_update(self) -> bool:
         """
-        Put the weights and optimizer state back as they were before the last :meth:`update`, when that update
-        turned out to give non-finite outputs (seen at the next forward pass). ``False`` when this learner keeps
-        no copy (the fused kernels check before writing instead): nothing is changed then.
+        Put the weights and optimizer state back as they were before the last update, when that update turned
+        out to give non-finite outputs (seen at the next forward pass). ``False`` when this learner keeps no
+        copy (the fused kernels check before writing instead): nothing is changed then.
         """
         return False
 
 
 class ACLearner(Learner):
     """
-    Per-step math of Stream AC(λ) (Algorithm 7) for one policy (actor π_θ and critic v̂_w).
+    Per-step math of Stream AC(λ) (Algorithm 7) for one policy (actor π_θ and critic v̂_w): two methods,
+    :meth:`act` and :meth:`update_and_act`. Actions are sampled from :attr:`draws` (one row per action
+    taken); a Gaussian action is rounded to float32 (the policy's precision) and clipped to the action
+    space's bounds for the environment.
 
-    Action sampling from standard draws: for a Gaussian policy ``A = μ(S) + σ(S)·ε`` with
-    ``ε ~ N(0, I)`` of shape ``(action_dim,)``, rounded to float32 (the policy's precision); for a
-    softmax policy ``A`` is the smallest index ``a`` with ``u < Σ_{b≤a} π(b|S)`` for one ``u ~ U[0, 1)``
-    (shape ``(1,)``), clipped to ``n − 1``.
+    :param draws: the standard draws of the actions
     """
 
-    #: set by the algorithm while nothing can change the optimizer's group hyperparameters (no callback,
-    #: constant step size): a learner may then keep the values it read at its first update
-    fixed_hyperparameters: bool = False
-    #: the learner sums the statistics of its updates itself (see :meth:`pop_statistics`)
-    accumulates_statistics: ClassVar[bool] = False
+    statistics: ClassVar[dict[str, int]] = AC_STATISTICS
+
+    def __init__(self, draws: ActionDraws) -> None:
+        super().__init__()
+        self.draws = draws
 
     @abstractmethod
-    def act(self, obs: np.ndarray, noise: np.ndarray) -> np.ndarray:
+    def act(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """
-        Sample ``A ~ π(·|S)`` (unclipped) from the standard draws ``noise``.
+        ``A ~ π(·|S)`` from the next row of :attr:`draws` (which it consumes). When the last
+        :meth:`update_and_act` prepared the action of this same ``obs`` array and the actor's weights did not
+        change since, that action is returned.
 
-        :return: the action, float32 of shape ``(action_dim,)`` (Gaussian) or int64 of shape ``()``
+        :return: the action as the update needs it (float32 ``(action_dim,)``, unclipped; or int64 ``()``) and
+            the batch of one action for the environment (``(1, action_dim)`` clipped, or ``(1,)``)
+        :raises DivergenceError: when the policy's outputs (so the action) are not finite
         """
-
-    def act_clipped(
-        self, obs: np.ndarray, noise: np.ndarray, low: np.ndarray, high: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """
-        :meth:`act` for a Gaussian policy, plus the action clipped to ``[low, high]`` for the environment.
-
-        :return: the unclipped action (shape ``(action_dim,)``, what the update needs) and a new array of
-            shape ``(1, action_dim)`` with the clipped action (a NaN stays NaN)
-        """
-        action = self.act(obs, noise)
-        return action, np.minimum(np.maximum(action, low), high)[None]
 
     @abstractmethod
-    def update(
-        self,
-        obs: np.ndarray,
-        action: np.ndarray,
-        reward: float,
-        next_obs: np.ndarray,
-        terminated: bool,
-        reset: bool,
-        next_act_obs: np.ndarray | None = None,
-    ) -> ACUpdateInfo:
-        """
-        One Stream AC(λ) step: ``δ = R + γ v̂(S′) − v̂(S)`` (``v̂(S′) = 0`` if ``terminated``),
-        ``z_w ← γλ z_w + ∇v̂(S)``, ``z_θ ← γλ z_θ + ∇(log π(A|S) + τ sign(δ) H(π(·|S)))``, then ObGD on
-        both networks with the same δ; traces zeroed afterwards if ``reset``.
-
-        ``next_act_obs`` is the observation the next :meth:`act` call will get (S′, or the first
-        observation of the next episode); a learner may run the actor's forward pass on it with the
-        new weights now. It changes no result.
-
-        Writes nothing (weights, traces, optimizer state) when the result would not be finite: δ, a trace
-        norm, a new weight or trace; the report then holds a non-finite δ or trace norm (the caller raises).
-        """
-
     def update_and_act(
         self,
         obs: np.ndarray,
@@ -140,44 +181,25 @@ class ACLearner(Learner):
         terminated: bool,
         reset: bool,
         next_act_obs: np.ndarray,
-        noise: np.ndarray,
-        low: np.ndarray | None = None,
-        high: np.ndarray | None = None,
-    ) -> tuple[ACUpdateInfo, np.ndarray | None, np.ndarray | None]:
+    ) -> ACUpdateInfo:
         """
-        :meth:`update`, then (optionally) the next action: sampled for ``next_act_obs`` from ``noise`` with
-        the new weights, as :meth:`act` (or :meth:`act_clipped` when ``low`` and ``high`` are given) would.
-
-        :return: the update's report, and the next action and its environment version (shape
-            ``(1, ...)``), or ``None, None`` when no action was prepared (this default never prepares one;
-            nor does any learner after a divergence). A prepared action stays valid while
-            :meth:`prepared` says so.
+        One Stream AC(λ) step: ``δ = R + γ v̂(S′) − v̂(S)`` (``v̂(S′) = 0`` if ``terminated``),
+        ``z_w ← γλ z_w + ∇v̂(S)``, ``z_θ ← γλ z_θ + ∇(log π(A|S) + τ sign(δ) H(π(·|S)))``, then ObGD on
+        both networks with the same δ; traces zeroed afterwards if ``reset``. Then the next action, for
+        ``next_act_obs`` (S′, or the first observation of the next episode), is prepared with the new weights
+        and the next row of :attr:`draws`, for the next :meth:`act` on that array (it changes no result).
         """
-        return self.update(obs, action, reward, next_obs, terminated, reset, next_act_obs), None, None
-
-    def pop_statistics(self) -> tuple[int, tuple[float, ...]]:
-        """
-        The number of successful updates since the last call and the sums over them of ``|δ|``, the entropy,
-        ``[actor_scale < 1]``, ``actor_scale``, ``[critic_scale < 1]`` and ``critic_scale``; then starts
-        again from zero. ``(0, ())`` for a learner that does not accumulate them.
-        """
-        return 0, ()
-
-    def prepared(self, obs: np.ndarray, trusted: bool = False) -> bool:
-        """
-        Whether the action that :meth:`update_and_act` prepared for ``obs`` is still valid: the actor
-        weights did not change since. ``False`` when none was prepared.
-
-        :param trusted: the caller guarantees that nothing wrote the weights since (skips the check)
-        """
-        return False
 
 
 class ValueLearner(Learner):
     """
     Per-step math of the value-based stream-x algorithms (Q(λ), SARSA(λ), TD(λ)) for one network
-    ``q̂(S, ·)`` with ``n`` outputs (``n = 1`` for a state-value function).
+    ``q̂(S, ·)`` with ``n`` outputs (``n = 1`` for a state-value function): two methods, :meth:`values`
+    and :meth:`update`. An implementation may keep the forward passes of the last observations given to
+    :meth:`values` for an :meth:`update` on the *same array object* while the weights are unchanged.
     """
+
+    statistics: ClassVar[dict[str, int]] = VALUE_STATISTICS
 
     @abstractmethod
     def values(self, obs: np.ndarray) -> np.ndarray:
@@ -188,7 +210,4 @@ class ValueLearner(Learner):
         """
         ``δ = target − q̂(S, index)``; if ``cut_trace`` the trace is zeroed first (Watkins' cut after a
         non-greedy action); ``z ← γλ z + ∇q̂(S, index)``; ObGD step; trace zeroed afterwards if ``reset``.
-
-        Writes nothing (weights, traces, optimizer state) when the result would not be finite: δ, the trace
-        norm, a new weight or trace; the report then holds a non-finite δ or trace norm (the caller raises).
         """
