@@ -29,7 +29,6 @@ import numpy as np
 import torch
 from gymnasium import spaces
 from stable_baselines3.common.base_class import BaseAlgorithm
-from stable_baselines3.common.callbacks import ConvertCallback
 from stable_baselines3.common.env_util import is_wrapped
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.policies import BasePolicy
@@ -39,7 +38,9 @@ from stable_baselines3.common.vec_env import VecEnv, is_vecenv_wrapped, unwrap_v
 from stable_baselines3.common.vec_env.patch_gym import _patch_env
 
 from sb3_stream.common.checks import check_keywords, check_policy_kwargs
+from sb3_stream.common.learner import Learner
 from sb3_stream.common.normalize import (
+    ObservationNormalizer,
     RewardScaler,
     VecScaleReward,
     VecTimeFeature,
@@ -48,6 +49,7 @@ from sb3_stream.common.normalize import (
     time_limit_of,
 )
 from sb3_stream.common.optim import StreamOptimizer, get_stream_optimizer_class
+from sb3_stream.common.policies import NormalizedInputPolicy
 from sb3_stream.common.utils import (
     DivergenceError,
     atomic_write,
@@ -59,61 +61,6 @@ from sb3_stream.common.vec_env import StreamVecEnv
 SelfStreamAlgorithm = TypeVar("SelfStreamAlgorithm", bound="StreamAlgorithm")
 
 BACKENDS = ("auto", "fused", "autograd")
-
-
-class StepStatistics:
-    """
-    Means of per-update quantities between two ``dump_logs`` calls, cheap to feed every step: rows of
-    values for a fixed tuple of keys are appended and folded into sums every ``fold_every`` rows.
-    """
-
-    def __init__(self, fold_every: int = 1024) -> None:
-        self.sums: dict[str, float] = {}
-        self.count = 0
-        self.fold_every = fold_every
-        self._keys: tuple[str, ...] = ()
-        self._rows: list[tuple[float, ...]] = []
-
-    def add(self, **values: float) -> None:
-        """Add one row given as keyword arguments."""
-        self.add_row(tuple(values), tuple(values.values()))
-
-    def add_row(self, keys: tuple[str, ...], values: tuple[float, ...]) -> None:
-        """Add one row: ``values[i]`` for ``keys[i]`` (fastest with the same ``keys`` object every step)."""
-        if keys is not self._keys and keys != self._keys:
-            self._fold()
-            self._keys = keys
-        rows = self._rows
-        rows.append(values)
-        if len(rows) >= self.fold_every:
-            self._fold()
-
-    def add_sums(self, keys: tuple[str, ...], count: int, sums: tuple[float, ...]) -> None:
-        """Add ``count`` rows given by their sums (``sums[i]`` for ``keys[i]``)."""
-        self._fold()
-        for key, value in zip(keys, sums, strict=True):
-            self.sums[key] = self.sums.get(key, 0.0) + value
-        self.count += count
-
-    def _fold(self) -> None:
-        rows = self._rows
-        if rows:
-            sums = self.sums
-            for key, column in zip(self._keys, zip(*rows, strict=True), strict=True):
-                sums[key] = sums.get(key, 0.0) + math.fsum(column)
-            self.count += len(rows)
-            self._rows = []
-
-    def means(self) -> dict[str, float]:
-        self._fold()
-        if self.count == 0:
-            return {}
-        return {key: value / self.count for key, value in self.sums.items()}
-
-    def clear(self) -> None:
-        self.sums = {}
-        self.count = 0
-        self._rows = []
 
 
 class StreamAlgorithm(BaseAlgorithm):
@@ -237,15 +184,11 @@ class StreamAlgorithm(BaseAlgorithm):
         self._last_input: np.ndarray | None = None
         #: random generator of exploration (its state is saved with the model)
         self.rng = np.random.default_rng(seed)
-        self.learner: Any = None
+        self.learner: Learner | None = None
         self.learner_backend: str | None = None
-        self._step_stats = StepStatistics()
         self._last_dump_timesteps = 0
         #: the algorithm's class name (saved, so that loading with another class can say which one saved it)
         self.algorithm_class = type(self).__name__
-        #: True inside learn() while no callback runs between two steps: the weights then change only in
-        #: ``_stream_update`` (lets an algorithm trust what it prepared for the next step without checks)
-        self._steps_unobserved = False
         if self.env is not None:
             self._check_spaces()
             self._wrap_stream_env()
@@ -363,6 +306,11 @@ class StreamAlgorithm(BaseAlgorithm):
         super().set_env(self.env, force_reset=force_reset)
 
     # ------------------------------------------------------------------ model
+    @property
+    def obs_normalizer(self) -> ObservationNormalizer:
+        """The policy's observation normalization (its first, non-trainable stage)."""
+        return cast(NormalizedInputPolicy, self.policy).obs_normalizer
+
     @staticmethod
     def _saved_algorithm_class(path: str | pathlib.Path | io.BufferedIOBase) -> str | None:
         """The name of the algorithm class that saved the zip at ``path`` (``None``: unknown or not a file path)."""
@@ -390,7 +338,8 @@ class StreamAlgorithm(BaseAlgorithm):
         self._constant_lr = not callable(self.learning_rate)
         self.learner = None
         self.learner_backend = None
-        self._step_stats = StepStatistics()
+        self._statistics_count = 0
+        self._statistics_sums: dict[str, float] = {}
 
     def _stream_policy_kwargs(self, **kappas: float) -> dict[str, Any]:
         """
@@ -409,7 +358,7 @@ class StreamAlgorithm(BaseAlgorithm):
         }
 
     @abstractmethod
-    def _make_learner(self, backend: str) -> tuple[Any, str]:
+    def _make_learner(self, backend: str) -> tuple[Learner, str]:
         """
         Build the per-step learner for ``backend`` (``"auto"``, ``"fused"`` or ``"autograd"``).
 
@@ -417,7 +366,8 @@ class StreamAlgorithm(BaseAlgorithm):
         """
 
     def _retire_learner(self) -> None:
-        """Drop the learner (a new one is built by the next ``learn()``)."""
+        """Drop the learner (a new one is built by the next ``learn()``), keeping its statistics."""
+        self._collect_statistics()
         self.learner = None
 
     def _build_learner(self) -> None:
@@ -433,7 +383,7 @@ class StreamAlgorithm(BaseAlgorithm):
         cast(StreamOptimizer, self.policy.optimizer).reset_traces()
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "learner", "_step_stats", "_steps_unobserved"]
+        return [*super()._excluded_save_params(), "learner", "_statistics_count", "_statistics_sums"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "policy.optimizer"], []
@@ -486,7 +436,7 @@ class StreamAlgorithm(BaseAlgorithm):
         total_timesteps: int,
         callback: MaybeCallback = None,
         log_interval: int | None = 10,
-        tb_log_name: str = "Stream",
+        tb_log_name: str | None = None,
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfStreamAlgorithm:
@@ -496,7 +446,7 @@ class StreamAlgorithm(BaseAlgorithm):
         :param total_timesteps: number of environment steps
         :param callback: callback(s) called after every step (after its update)
         :param log_interval: dump the logs every ``log_interval`` episodes (``None``: never)
-        :param tb_log_name: name of the TensorBoard run
+        :param tb_log_name: name of the TensorBoard run (default: the algorithm's class name)
         :param reset_num_timesteps: start counting from 0 (and reset the env and the traces)
         :param progress_bar: display a progress bar (tqdm / rich)
         :return: the trained model
@@ -506,84 +456,77 @@ class StreamAlgorithm(BaseAlgorithm):
         if log_interval is not None and (isinstance(log_interval, bool) or not int(log_interval) >= 1):
             raise ValueError(f"Invalid log_interval={log_interval!r}: expected a number of episodes >= 1, or None")
         configure_single_sample_torch(self.num_threads)
-        env_was_reset = reset_num_timesteps or self._last_obs is None
+        new_episode = reset_num_timesteps or self._last_obs is None
         total_timesteps, callback = self._setup_learn(
-            total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
+            total_timesteps, callback, reset_num_timesteps, tb_log_name or type(self).__name__, progress_bar
         )
-        if env_was_reset:
+        if new_episode:
             self._reset_traces()
         self._build_learner()
         self.logger.record("config/backend", self.learner_backend, exclude="stdout")
-        self._learn_start_time = time.time_ns()
-        self._learn_start_steps = self.num_timesteps
-
-        # observations are normalized once, as they arrive (statistics updated first: the paper's order)
-        normalize = cast(Any, self.policy).obs_normalizer.update_normalize
-        if env_was_reset or self._last_input is None:
-            self._last_input = normalize(self._last_obs)
+        if new_episode or self._last_input is None:
+            self._last_input = self.obs_normalizer.update_normalize(self._last_obs)
         callback.on_training_start(locals(), globals())
         callback.on_rollout_start()
-        env = self.env
-        assert env is not None
-        # learn(callback=None) without a progress bar: nothing observes the per-step callback calls
-        idle_callback = isinstance(callback, ConvertCallback) and callback.callback is None
-        self._steps_unobserved = self.learner.weights_unobserved = idle_callback
-        before = _StatisticsUndo(cast(Any, self.policy).obs_normalizer.statistics, self.reward_scaler)
-        try:
-            while self.num_timesteps < total_timesteps:
-                obs = self._last_input
-                # ``actions`` is what callbacks see (as in SB3): the batch sent to the environment
-                try:
-                    learner_action, actions = self._stream_step(obs)  # type: ignore[arg-type]
-                except DivergenceError:
-                    # the last update left weights with non-finite outputs: undo it where the learner can
-                    if before.saved and self.learner.undo_last_update():
-                        self._undo_step(before)
-                    raise
-                before.save()  # restored if this step's update diverges
-                new_obs, rewards, dones, infos = env.step(actions)
-                self.num_timesteps += 1
-                reward = float(rewards[0])
-                if not math.isfinite(reward):
-                    check_finite(np.zeros(1), rewards)
-                done = bool(dones[0])
-                if done:
-                    info = infos[0]
-                    next_obs = normalize(info["terminal_observation"][None], "environment (terminal observation)")
-                    terminated = not info.get("TimeLimit.truncated", False)
-                    new_input = normalize(new_obs)
-                else:
-                    next_obs = new_input = normalize(new_obs)
-                    terminated = False
-                try:
-                    self._stream_update(obs, learner_action, reward, next_obs, terminated, done, new_input)  # type: ignore[arg-type]
-                except DivergenceError:
-                    self._undo_step(before)  # the learner wrote nothing; the statistics are put back
-                    raise
-                self._last_obs = new_obs  # type: ignore[assignment]
-                self._last_input = new_input
-                self._last_episode_starts = dones
-                self._current_progress_remaining = 1.0 - float(self.num_timesteps) / float(total_timesteps)
-                if not self._constant_lr:
-                    self._update_learning_rate(self.policy.optimizer)
-
-                if done:  # Monitor's "episode" info (and "is_success") only come with an episode end
-                    self._update_info_buffer(infos, dones)
-                    self._episode_num += 1
-
-                if not idle_callback:
-                    callback.update_locals(locals())
-                    if not callback.on_step():
-                        break
-                if done and log_interval is not None and self._episode_num % log_interval == 0:
-                    self.dump_logs()
-        finally:
-            self._steps_unobserved = False
+        undo = _StatisticsUndo(self.obs_normalizer.statistics, self.reward_scaler)
+        while self.num_timesteps < total_timesteps:
+            actions, new_obs, rewards, dones, infos = self._learn_step(undo)
+            self._update_current_progress_remaining(self.num_timesteps, total_timesteps)
+            if not self._constant_lr:
+                self._update_learning_rate(self.policy.optimizer)
+            if dones[0]:  # Monitor's "episode" info (and "is_success") only come with an episode end
+                self._update_info_buffer(infos, dones)
+                self._episode_num += 1
+            callback.update_locals(locals())
+            if not callback.on_step():
+                break
+            if dones[0] and log_interval is not None and self._episode_num % log_interval == 0:
+                self.dump_logs()
         if log_interval is not None and self.num_timesteps > self._last_dump_timesteps:
             self.dump_logs()  # the steps since the last episode-end dump (a short run still logs its scalars)
         callback.on_rollout_end()
         callback.on_training_end()
         return self
+
+    def _learn_step(self, undo: _StatisticsUndo) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[dict]]:
+        """
+        One environment step and its update. Observations are normalized once, as they arrive (statistics
+        updated first: the paper's order). After a divergence the statistics are as before the step.
+
+        :param undo: the copy of the observation and reward statistics taken before each step
+        :return: what SB3's callbacks see of the step: the actions sent to the env, and its returns
+        """
+        normalize = self.obs_normalizer.update_normalize
+        obs = self._last_input
+        try:
+            learner_action, actions = self._stream_step(obs)
+        except DivergenceError:
+            # the last update left weights with non-finite outputs: undo it where the learner can
+            if undo.saved and self.learner is not None and self.learner.undo_last_update():
+                self._undo_step(undo)
+            raise
+        undo.save()
+        new_obs, rewards, dones, infos = self.env.step(actions)  # type: ignore[union-attr]
+        self.num_timesteps += 1
+        reward = float(rewards[0])
+        if not math.isfinite(reward):
+            check_finite(np.zeros(1), rewards)
+        done = bool(dones[0])
+        if done:
+            info = infos[0]
+            next_obs = normalize(info["terminal_observation"][None], "environment (terminal observation)")
+            terminated = not info.get("TimeLimit.truncated", False)
+            new_input = normalize(new_obs)
+        else:
+            next_obs = new_input = normalize(new_obs)
+            terminated = False
+        try:
+            self._stream_update(obs, learner_action, reward, next_obs, terminated, done, new_input)
+        except DivergenceError:
+            self._undo_step(undo)  # the learner wrote nothing; the statistics are put back
+            raise
+        self._last_obs, self._last_input, self._last_episode_starts = new_obs, new_input, dones
+        return actions, new_obs, rewards, dones, infos
 
     def _undo_step(self, undo: _StatisticsUndo) -> None:
         """
@@ -594,11 +537,22 @@ class StreamAlgorithm(BaseAlgorithm):
         self.num_timesteps -= 1
         self._last_obs = self._last_input = None  # type: ignore[assignment]
 
-    def _record_step_statistics(self) -> None:
-        """Write the means of the per-update statistics (subclasses add their own keys)."""
-        for key, value in self._step_stats.means().items():
+    def _collect_statistics(self) -> None:
+        """Add the learner's statistics sums to the model's (before the logs are written or the learner dropped)."""
+        if self.learner is not None:
+            count, sums = self.learner.pop_statistics()
+            self._statistics_count += count
+            for key, value in sums.items():
+                self._statistics_sums[key] = self._statistics_sums.get(key, 0.0) + value
+
+    def _record_step_statistics(self, means: dict[str, float]) -> None:
+        """
+        Write the means of the per-update statistics since the last dump (subclasses add their own keys).
+
+        :param means: ``name → mean`` of the learner's statistics (empty when no update succeeded)
+        """
+        for key, value in means.items():
             self.logger.record(f"train/{key}", value)
-        self._step_stats.clear()
 
     def dump_logs(self) -> None:
         """Write the logs: episodes, speed, per-update statistics (also called by ``LogEveryNTimesteps``)."""
@@ -614,7 +568,10 @@ class StreamAlgorithm(BaseAlgorithm):
         self.logger.record("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
         self.logger.record("train/learning_rate", self.lr_schedule(self._current_progress_remaining))
         self.logger.record("train/n_updates", self._n_updates)
-        self._record_step_statistics()
+        self._collect_statistics()
+        count, sums = self._statistics_count, self._statistics_sums
+        self._record_step_statistics({key: value / count for key, value in sums.items()} if count else {})
+        self._statistics_count, self._statistics_sums = 0, {}
         check_finite_parameters(self.policy)
         self.logger.dump(step=self.num_timesteps)
         self._last_dump_timesteps = self.num_timesteps

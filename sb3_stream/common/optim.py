@@ -41,12 +41,12 @@ class StreamOptimizer(Protocol):
     def reset_traces(self) -> None: ...
 
 
-class _StepStatistics:
+class _LastStepReport:
     """``last_step_scale`` / ``last_trace_norm`` per group; restored after unpickling / deepcopy."""
 
     param_groups: list[dict[str, Any]]
 
-    def _init_step_statistics(self) -> None:
+    def _init_last_step_report(self) -> None:
         #: ``α_eff / α`` of the last step, one entry per parameter group (1.0 = not scaled down)
         self.last_step_scale: list[float] = [1.0] * len(self.param_groups)
         #: ``‖z‖₁`` of the last step, one entry per parameter group
@@ -54,7 +54,7 @@ class _StepStatistics:
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         super().__setstate__(state)  # type: ignore[misc]
-        self._init_step_statistics()
+        self._init_last_step_report()
 
 
 def _check_hyperparameters(lr: float, gamma: float, lamda: float, kappa: float) -> None:
@@ -68,7 +68,7 @@ def _check_hyperparameters(lr: float, gamma: float, lamda: float, kappa: float) 
         raise ValueError(f"Invalid scaling factor kappa={kappa!r}: expected a finite number > 0")
 
 
-class ObGD(_StepStatistics, Optimizer):
+class ObGD(_LastStepReport, Optimizer):
     """
     Overshooting-bounded Gradient Descent (Algorithm 3 of the stream-x paper) with accumulating
     eligibility traces.
@@ -97,7 +97,7 @@ class ObGD(_StepStatistics, Optimizer):
         super().__init__(params, defaults)
         for group in self.param_groups:
             _check_hyperparameters(group["lr"], group["gamma"], group["lamda"], group["kappa"])
-        self._init_step_statistics()
+        self._init_last_step_report()
 
     def _trace(self, p: Tensor) -> Tensor:
         state = self.state[p]
@@ -152,7 +152,7 @@ class ObGD(_StepStatistics, Optimizer):
                 self._trace(p).zero_()
 
 
-class AdaptiveObGD(_StepStatistics, Optimizer):
+class AdaptiveObGD(_LastStepReport, Optimizer):
     """
     Adaptive ObGD (Algorithm 9, appendix B of the stream-x paper): ObGD on an RMSProp-normalized
     update direction.
@@ -192,7 +192,7 @@ class AdaptiveObGD(_StepStatistics, Optimizer):
             lr=lr, gamma=gamma, lamda=lamda, kappa=kappa, beta2=beta2, eps=eps, bias_correction=bias_correction
         )
         super().__init__(params, defaults)
-        self._init_step_statistics()
+        self._init_last_step_report()
 
     def _state(self, p: Tensor) -> dict[str, Any]:
         state = self.state[p]
@@ -251,7 +251,7 @@ class AdaptiveObGD(_StepStatistics, Optimizer):
                 self._state(p)[TRACE_KEY].zero_()
 
 
-class _EligibilityTraceMixin(_StepStatistics):
+class _EligibilityTraceMixin(_LastStepReport):
     """
     Turns a standard torch optimizer into a trace-based one for the "classic" ablations: the trace
     ``z ← γλz + ∇f`` is kept in the optimizer state and the inner rule is applied to the gradient
@@ -272,7 +272,7 @@ class _EligibilityTraceMixin(_StepStatistics):
         for group in self.param_groups:
             group.setdefault("gamma", gamma)
             group.setdefault("lamda", lamda)
-        self._init_step_statistics()
+        self._init_last_step_report()
 
     def step(self, delta: float, reset: bool = False) -> None:  # type: ignore[override]
         """

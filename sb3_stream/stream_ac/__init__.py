@@ -1,4 +1,4 @@
 from sb3_stream.stream_ac.policies import CnnPolicy, MlpPolicy, StreamACPolicy
-from sb3_stream.stream_ac.stream_ac import AutogradACLearner, StreamAC
+from sb3_stream.stream_ac.stream_ac import StreamAC
 
-__all__ = ["AutogradACLearner", "CnnPolicy", "MlpPolicy", "StreamAC", "StreamACPolicy"]
+__all__ = ["CnnPolicy", "MlpPolicy", "StreamAC", "StreamACPolicy"]

@@ -3,147 +3,18 @@
 from __future__ import annotations
 
 import math
-from typing import Any, ClassVar, TypeVar, cast
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
 from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.type_aliases import GymEnv, Schedule
 
-from sb3_stream.common.base import StreamAlgorithm, sign
-from sb3_stream.common.learner import ACLearner, ACUpdateInfo
-from sb3_stream.common.learners import StepGuard, all_finite, select_learner
-from sb3_stream.common.optim import StreamOptimizer
-from sb3_stream.common.utils import DivergenceError
+from sb3_stream.common.base import StreamAlgorithm, is_finite
+from sb3_stream.common.learner import ACLearner, ActionDraws
+from sb3_stream.learners import make_ac_learner
 from sb3_stream.stream_ac.policies import CnnPolicy, MlpPolicy, StreamACPolicy
-
-SelfStreamAC = TypeVar("SelfStreamAC", bound="StreamAC")
-
-#: actions whose standard draws are taken from the generator at once
-_DRAW_BLOCK = 256
-
-#: per-update statistics logged as ``train/<key>`` (means between two log dumps)
-_STATISTICS = (
-    "abs_td_error",
-    "entropy",
-    "actor_scaled_fraction",
-    "actor_step_scale",
-    "critic_scaled_fraction",
-    "critic_step_scale",
-)
-
-
-class AutogradACLearner(ACLearner):
-    """
-    The reference Stream AC(λ) update with PyTorch autograd; works for any ``StreamACPolicy``
-    (any features extractor, activation or architecture).
-
-    :param policy: the actor-critic policy; its ``optimizer`` is the stream optimizer (group 0 actor,
-        group 1 critic)
-    :param gamma: discount factor γ
-    :param entropy_coef: entropy coefficient τ
-    """
-
-    backend: ClassVar[str] = "autograd"
-
-    def __init__(self, policy: StreamACPolicy, gamma: float, entropy_coef: float) -> None:
-        self.policy = policy
-        self.optimizer = cast(StreamOptimizer, policy.optimizer)
-        self.gamma = gamma
-        self.entropy_coef = entropy_coef
-        self.continuous = isinstance(policy.action_space, spaces.Box)
-        self.device = policy.device
-        self._guard = StepGuard(policy.optimizer)
-        #: (observation, weights version, π(·|S)) from the last update's output check, reused by act()
-        self._checked: tuple[np.ndarray, int, Any] | None = None
-
-    def _tensor(self, obs: np.ndarray) -> torch.Tensor:
-        return torch.as_tensor(obs, device=self.device)
-
-    def _weights_version(self) -> int:
-        return sum(p._version for p in self._guard.params)
-
-    def act(self, obs: np.ndarray, noise: np.ndarray) -> np.ndarray:
-        with torch.no_grad():
-            checked = self._checked
-            if checked is not None and checked[0] is obs and checked[1] == self._weights_version():
-                dist: Any = checked[2]  # computed by the last update's output check, with these weights
-            else:
-                try:
-                    dist = self.policy.actor_distribution(self._tensor(obs)).distribution
-                except ValueError as error:  # torch's distribution check: the policy outputs are not finite
-                    raise DivergenceError(f"The policy's outputs on the observation are not finite: {error}") from None
-            self._checked = None
-            if self.continuous:
-                action = dist.mean[0] + dist.stddev[0] * torch.as_tensor(noise, dtype=dist.mean.dtype)
-                return action.cpu().numpy()
-            cdf = dist.probs[0].cumsum(0)
-            index = int(torch.searchsorted(cdf, torch.tensor([float(noise[0])], dtype=cdf.dtype), right=True))
-            return np.array(min(index, cdf.numel() - 1), dtype=np.int64)
-
-    def update(
-        self,
-        obs: np.ndarray,
-        action: np.ndarray,
-        reward: float,
-        next_obs: np.ndarray,
-        terminated: bool,
-        reset: bool,
-        next_act_obs: np.ndarray | None = None,
-    ) -> ACUpdateInfo:
-        policy, S = self.policy, self._tensor(obs)
-        with torch.no_grad():
-            v_next = 0.0 if terminated else float(policy.critic_value(self._tensor(next_obs)))
-        v = policy.critic_value(S).sum()  # v̂(S, w)
-        delta = reward + self.gamma * v_next - float(v.detach())  # δ = R + γ v̂(S′) − v̂(S)
-        try:
-            dist = policy.actor_distribution(S)
-        except ValueError:  # torch's distribution check: the policy outputs are not finite
-            return ACUpdateInfo(math.nan, math.nan, math.nan, math.nan, math.nan)
-        A = torch.as_tensor(action, device=self.device)[None]
-        log_prob = dist.log_prob(A).sum()  # log π(A|S, θ)
-        entropy = cast(torch.Tensor, dist.entropy()).sum()  # H(π(·|S, θ))
-        entropy_value = float(entropy.detach())
-        if not math.isfinite(float(log_prob.detach()) + entropy_value):
-            return ACUpdateInfo(math.nan, entropy_value, math.nan, math.nan, math.nan)
-        # One backward: the actor and critic share no parameters, so p.grad holds ∇_w v̂(S) for the
-        # critic and ∇_θ(log π(A|S) + τ sign(δ) H) for the actor.
-        self.policy.optimizer.zero_grad(set_to_none=True)
-        (v + log_prob + self.entropy_coef * sign(delta) * entropy).backward()
-        if not math.isfinite(delta):
-            return ACUpdateInfo(delta, entropy_value, math.nan, math.nan, math.nan)
-        # z ← γλz + ∇…; w ← w + α_eff δ z (ObGD with κ_π for θ, κ_v for w); z ← 0 at episode end
-        self._guard.save()
-        self.optimizer.step(delta, reset=reset)
-        scales, norms = self.optimizer.last_step_scale, self.optimizer.last_trace_norm
-        trace_norm = norms[0] + norms[1]
-        if not (math.isfinite(trace_norm) and self._guard.finite() and self._outputs_finite(next_act_obs)):
-            self._guard.restore()  # a non-finite weight, trace or output: nothing of this step remains
-            return ACUpdateInfo(delta, entropy_value, math.nan, math.nan, math.inf)
-        return ACUpdateInfo(delta, entropy_value, scales[0], scales[1], trace_norm)
-
-    def undo_last_update(self) -> bool:
-        return self._guard.restore()
-
-    def _outputs_finite(self, obs: np.ndarray | None) -> bool:
-        """
-        Whether v̂ and π(·|S) with the new weights are finite on the next observation acted on (the distribution
-        is kept for the next :meth:`act` on that observation, while the weights stay as they are).
-        """
-        if obs is None:
-            return True
-        with torch.no_grad():
-            x = self._tensor(obs)
-            try:
-                dist: Any = self.policy.actor_distribution(x).distribution
-            except ValueError:  # torch's distribution check on non-finite parameters
-                return False
-            params = (dist.mean, dist.stddev) if self.continuous else (dist.probs,)
-            if not all_finite([*params, self.policy.critic_value(x)]):
-                return False
-        self._checked = (obs, self._weights_version(), dist)
-        return True
 
 
 class StreamAC(StreamAlgorithm):
@@ -158,8 +29,8 @@ class StreamAC(StreamAlgorithm):
     zeroed after the update of an episode's last step.
 
     ``A ~ π(·|S′, θ)`` for the next step is sampled right after the update, with the new weights (the fused
-    backend does both in one kernel call); its standard draws come from ``rng`` (saved with the model), the
-    k-th draw serving the k-th action.
+    backend does both in one kernel call); its standard draws come from ``action_draws`` (drawn from ``rng``
+    and saved with the model), the k-th row serving the k-th action.
 
     Defaults are the paper's agent: 128×128 LayerNorm networks, SparseInit 90%, α = 1, γ = 0.99,
     λ = 0.8, κ_π = 3, κ_v = 2, τ = 0.01, Welford observation normalization, reward scaling and the
@@ -199,6 +70,7 @@ class StreamAC(StreamAlgorithm):
         "CnnPolicy": CnnPolicy,
     }
     policy: StreamACPolicy
+    learner: ACLearner
 
     def __init__(
         self,
@@ -233,16 +105,8 @@ class StreamAC(StreamAlgorithm):
         self.entropy_coef = entropy_coef
         self.actor_kappa = actor_kappa
         self.critic_kappa = critic_kappa
-        #: the draws of the next action (made after the last update; saved with the model)
-        self._pending_noise: np.ndarray | None = None
-        #: a block of draws taken from ``rng`` and the index of the next unused row (saved with the model)
-        self._draw_block: np.ndarray | None = None
-        self._draw_index = 0
-        #: the next action prepared by the learner for the observation ``_pending_obs`` (not saved)
-        self._pending_action: tuple[np.ndarray, np.ndarray] | None = None
-        self._pending_obs: np.ndarray | None = None
-        #: the prepared action is known to be valid (prepared in this learn() call, no callback since)
-        self._pending_trusted = False
+        #: the standard draws of the actions, one row per action (saved with the model)
+        self.action_draws: ActionDraws | None = None
         super().__init__(
             policy,
             env,
@@ -277,61 +141,19 @@ class StreamAC(StreamAlgorithm):
         if not isinstance(policy, StreamACPolicy):
             raise TypeError(f"StreamAC needs a StreamACPolicy subclass, got {type(policy).__name__}")
         self.policy = policy.to(self.device)
-        self._continuous = isinstance(self.action_space, spaces.Box)
-        if self._continuous:
-            assert isinstance(self.action_space, spaces.Box)
-            self._action_dim = int(np.prod(self.action_space.shape))
-            self._action_low: np.ndarray | None = self.action_space.low.astype(np.float32)
-            self._action_high: np.ndarray | None = self.action_space.high.astype(np.float32)
-        else:
-            self._action_dim = 1
-            self._action_low = self._action_high = None
+        gaussian = isinstance(self.action_space, spaces.Box)
+        self._action_dim = int(np.prod(self.action_space.shape)) if gaussian else 1
+        if self.action_draws is None:
+            self.action_draws = ActionDraws(self.rng, self._action_dim, gaussian)
+        else:  # loaded: one generator for both (a save pickles the attributes one by one)
+            self.rng = self.action_draws.rng
 
     def _make_learner(self, backend: str) -> tuple[ACLearner, str]:
-        policy, gamma, tau = self.policy, self.gamma, self.entropy_coef
-        return select_learner(
-            backend,
-            lambda fused: fused.make_fused_ac_learner(policy, policy.optimizer, gamma, tau),
-            lambda: AutogradACLearner(policy, gamma, tau),
-        )
-
-    def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_pending_action", "_pending_obs", "_pending_trusted"]
-
-    def _draw(self) -> np.ndarray:
-        """
-        The standard draws of one action: ε ~ N(0, I) (Gaussian) or u ~ U[0, 1) (softmax). They are
-        taken from ``rng`` in blocks of ``_DRAW_BLOCK`` actions (the same numbers, in the same order, as
-        one call per action); the rest of a block is saved with the model.
-        """
-        block, i = self._draw_block, self._draw_index
-        if block is None or i >= block.shape[0]:
-            shape = (_DRAW_BLOCK, self._action_dim)
-            block = self._draw_block = self.rng.standard_normal(shape) if self._continuous else self.rng.random(shape)
-            i = 0
-        self._draw_index = i + 1
-        return block[i]
+        assert self.action_draws is not None
+        return make_ac_learner(self.policy, self.gamma, self.entropy_coef, self.action_draws, backend)
 
     def _stream_step(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        # A ~ π(·|S, θ), unclipped for the update and clipped for the env. Each step's draws are made
-        # right after the previous update (so one learner call can also sample the action); the k-th
-        # draw of ``rng`` always serves the k-th action, across learn() calls and save / load.
-        pending = self._pending_action
-        if pending is not None and obs is self._pending_obs and self.learner.prepared(obs, self._pending_trusted):
-            self._pending_action = self._pending_obs = self._pending_noise = None
-            return pending
-        noise = self._pending_noise if self._pending_noise is not None else self._draw()
-        self._pending_action = self._pending_obs = self._pending_noise = None
-        if self._action_low is not None and self._action_high is not None:
-            action, env_action = self.learner.act_clipped(obs, noise, self._action_low, self._action_high)
-            if not math.isfinite(float(action.sum())):
-                raise DivergenceError(
-                    f"{type(self).__name__} diverged at step {self.num_timesteps}: the policy's action is not finite "
-                    f"({action!r}); the last update left weights whose outputs are NaN / Inf"
-                )
-            return action, env_action
-        action = self.learner.act(obs, noise)
-        return action, action[None]
+        return self.learner.act(obs)  # A ~ π(·|S, θ): unclipped for the update, clipped for the env
 
     def _stream_update(
         self,
@@ -343,64 +165,16 @@ class StreamAC(StreamAlgorithm):
         done: bool,
         new_obs: np.ndarray,
     ) -> None:
-        noise = self._draw()  # for the next action (on ``new_obs``)
-        learner = self.learner
-        learner.fixed_hyperparameters = self._steps_unobserved and self._constant_lr
-        info, next_action, next_env_action = learner.update_and_act(
-            obs, action, reward, next_obs, terminated, done, new_obs, noise, self._action_low, self._action_high
-        )
-        delta, entropy, actor_scale, critic_scale, trace_norm = info
-        if not (math.isfinite(delta) and math.isfinite(trace_norm)):
-            self._raise_divergence(delta, trace_norm)
-        self._pending_noise, self._pending_obs = noise, new_obs
-        if next_action is not None:
-            self._pending_action = (next_action, next_env_action)  # type: ignore[assignment]
-            # with no callback in this learn() call, nothing can write the weights before the next step
-            self._pending_trusted = self._steps_unobserved
+        # δ = R + γ v̂(S′) − v̂(S); z_w ← γλz_w + ∇v̂(S); z_θ ← γλz_θ + ∇(log π(A|S) + τ sign(δ) H); ObGD on both;
+        # then A′ ~ π(·|new_obs) is prepared with the new weights
+        info = self.learner.update_and_act(obs, action, reward, next_obs, terminated, done, new_obs)
+        if not is_finite(info.delta, info.trace_norm):
+            self._raise_divergence(info.delta, info.trace_norm)
         self._n_updates += 1
-        if not learner.accumulates_statistics:
-            self._step_stats.add_row(
-                _STATISTICS,
-                (abs(delta), entropy, float(actor_scale < 1.0), actor_scale, float(critic_scale < 1.0), critic_scale),
-            )
 
-    def _collect_learner_statistics(self) -> None:
-        """Move the sums kept by the learner (fused kernels) into the step statistics."""
-        if self.learner is not None and self.learner.accumulates_statistics:
-            count, sums = self.learner.pop_statistics()
-            if count:
-                self._step_stats.add_sums(_STATISTICS, count, sums)
-
-    def _retire_learner(self) -> None:
-        self._collect_learner_statistics()
-        super()._retire_learner()
-
-    def _record_step_statistics(self) -> None:
-        self._collect_learner_statistics()
-        means = self._step_stats.means()
-        if self._continuous and "entropy" in means:
+    def _record_step_statistics(self, means: dict[str, float]) -> None:
+        if isinstance(self.action_space, spaces.Box) and "entropy" in means:
             # H = Σ_i (½ + ½ log 2π + log σ_i): the geometric mean of σ follows from the mean entropy
             log_std = means["entropy"] / self._action_dim - 0.5 * (1.0 + math.log(2.0 * math.pi))
             self.logger.record("train/std", math.exp(log_std))
-        super()._record_step_statistics()
-
-    def learn(
-        self: SelfStreamAC,
-        total_timesteps: int,
-        callback: MaybeCallback = None,
-        log_interval: int | None = 10,
-        tb_log_name: str = "StreamAC",
-        reset_num_timesteps: bool = True,
-        progress_bar: bool = False,
-    ) -> SelfStreamAC:
-        try:
-            return super().learn(
-                total_timesteps=total_timesteps,
-                callback=callback,
-                log_interval=log_interval,
-                tb_log_name=tb_log_name,
-                reset_num_timesteps=reset_num_timesteps,
-                progress_bar=progress_bar,
-            )
-        finally:
-            self._pending_trusted = False  # user code may write the weights before the next learn()
+        super()._record_step_statistics(means)

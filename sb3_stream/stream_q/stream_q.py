@@ -28,25 +28,20 @@ at 5% of the steps of ``learn``) is the default; the official MinAtar figures us
 from __future__ import annotations
 
 import math
-from typing import Any, ClassVar, TypeVar
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
 from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from stable_baselines3.common.utils import LinearSchedule
 
 from sb3_stream.common.base import StreamAlgorithm, is_finite
 from sb3_stream.common.learner import ValueLearner
-from sb3_stream.common.learners import make_value_learner
 from sb3_stream.common.utils import DivergenceError
+from sb3_stream.learners import make_value_learner
 from sb3_stream.stream_q.policies import AtariPolicy, CnnPolicy, MinAtarPolicy, MlpPolicy, StreamQPolicy
-
-SelfStreamQ = TypeVar("SelfStreamQ", bound="StreamQ")
-
-#: per-update statistics logged as ``train/<key>`` (means between two log dumps)
-_STATISTICS = ("abs_td_error", "scaled_fraction", "step_scale", "non_greedy_fraction")
 
 
 class StreamQ(StreamAlgorithm):
@@ -158,7 +153,8 @@ class StreamQ(StreamAlgorithm):
             raise ValueError(f"Invalid exploration_fraction={exploration_fraction!r}: expected a number in (0, 1]")
         if trace_cut not in ("before_update", "after_update"):
             raise ValueError(f"Invalid trace_cut={trace_cut!r}: expected 'before_update' or 'after_update'")
-        self.trace_cut = trace_cut
+        #: when a non-greedy action cuts the trace (``None``: never, as in SARSA(λ))
+        self.trace_cut: str | None = trace_cut if self.watkins_cut else None
         self.kappa = kappa
         self.exploration_initial_eps = exploration_initial_eps
         self.exploration_final_eps = exploration_final_eps
@@ -206,6 +202,8 @@ class StreamQ(StreamAlgorithm):
             raise TypeError(f"{type(self).__name__} needs a StreamQPolicy subclass, got {type(self.policy).__name__}")
         assert isinstance(self.action_space, spaces.Discrete)
         self._n_actions = int(self.action_space.n)
+        #: actions chosen and non-greedy ones among them since the last log dump
+        self._actions_chosen = self._non_greedy_chosen = 0
 
     def _make_learner(self, backend: str) -> tuple[ValueLearner, str]:
         return make_value_learner(self.policy.q_net, self.policy.optimizer, self._n_actions, backend)
@@ -224,8 +222,10 @@ class StreamQ(StreamAlgorithm):
                 f"{type(self).__name__} diverged at step {self.num_timesteps}: q̂(S, ·) = {q_values!r} is not finite; "
                 "the last update left weights whose outputs are NaN / Inf"
             )
+        self._actions_chosen += 1
         if self.rng.random() < self.exploration_rate:
             action = int(self.rng.integers(self._n_actions))
+            self._non_greedy_chosen += action != greedy
             return action, action != greedy
         return greedy, False
 
@@ -255,18 +255,20 @@ class StreamQ(StreamAlgorithm):
     ) -> None:
         index, non_greedy = action
         target = reward if terminated else reward + self.gamma * self._next_value(next_obs, done)
-        cut = non_greedy and self.watkins_cut  # Watkins: a non-greedy action ends the greedy return
-        cut_before = cut and self.trace_cut == "before_update"
-        cut_after = cut and self.trace_cut == "after_update"
-        info = self.learner.update(obs, index, target, cut_trace=cut_before, reset=done or cut_after)
+        cut = self.trace_cut if non_greedy else None  # Watkins: a non-greedy action ends the greedy return
+        info = self.learner.update(
+            obs, index, target, cut_trace=cut == "before_update", reset=done or cut == "after_update"
+        )
         if not is_finite(info.delta, info.trace_norm):
             self._raise_divergence(info.delta, info.trace_norm)
         self._n_updates += 1
-        self._step_stats.add_row(_STATISTICS, (abs(info.delta), float(info.scale < 1.0), info.scale, float(non_greedy)))
 
-    def _record_step_statistics(self) -> None:
+    def _record_step_statistics(self, means: dict[str, float]) -> None:
         self.logger.record("rollout/exploration_rate", self.exploration_rate)
-        super()._record_step_statistics()
+        if self._actions_chosen:
+            self.logger.record("train/non_greedy_fraction", self._non_greedy_chosen / self._actions_chosen)
+        self._actions_chosen = self._non_greedy_chosen = 0
+        super()._record_step_statistics(means)
 
     # ------------------------------------------------------------------ SB3 API
     def predict(
@@ -300,21 +302,3 @@ class StreamQ(StreamAlgorithm):
             if np.random.rand() < self.exploration_rate:
                 action[i] = self.action_space.sample()
         return action, state
-
-    def learn(
-        self: SelfStreamQ,
-        total_timesteps: int,
-        callback: MaybeCallback = None,
-        log_interval: int | None = 10,
-        tb_log_name: str = "StreamQ",
-        reset_num_timesteps: bool = True,
-        progress_bar: bool = False,
-    ) -> SelfStreamQ:
-        return super().learn(
-            total_timesteps=total_timesteps,
-            callback=callback,
-            log_interval=log_interval,
-            tb_log_name=tb_log_name,
-            reset_num_timesteps=reset_num_timesteps,
-            progress_bar=progress_bar,
-        )

@@ -11,16 +11,18 @@ the terminal observation for the bootstrap only. There is no trace cut for explo
 
 from __future__ import annotations
 
-from typing import TypeVar
+from typing import Any, ClassVar
 
 import numpy as np
-from stable_baselines3.common.type_aliases import MaybeCallback
+import torch
+from stable_baselines3.common.type_aliases import GymEnv, Schedule
 
+from sb3_stream.stream_q.policies import StreamQPolicy
 from sb3_stream.stream_q.stream_q import StreamQ
 
-SelfStreamSARSA = TypeVar("SelfStreamSARSA", bound="StreamSARSA")
 
-_SARSA_SUMMARY = """
+class StreamSARSA(StreamQ):
+    """
     Stream SARSA(λ) (Elsayed et al., "Streaming Deep Reinforcement Learning Finally Works", App. A):
     SARSA(λ) with ε-greedy actions, one transition at a time, ObGD, no buffer and no target network.
     The next action ``A′`` is chosen from ``q̂(S′, ·)`` before the update, used in
@@ -28,13 +30,101 @@ _SARSA_SUMMARY = """
     Unlike :class:`~sb3_stream.stream_q.StreamQ` the trace is never cut for exploratory actions
     (only zeroed at episode ends). Defaults, exploration schedule and draws are those of ``StreamQ``.
 
-"""
+    :param policy: the policy model (``"MlpPolicy"``, ``"CnnPolicy"`` (picks the MinAtar or Atari network
+        from the observation shape), ``"MinAtarPolicy"``, ``"AtariPolicy"`` or a ``StreamQPolicy`` class)
+    :param env: the environment (one env with Discrete actions; a Gymnasium env, a VecEnv with one env
+        or an id)
+    :param learning_rate: step size α (constant or schedule of the remaining progress)
+    :param gamma: discount factor γ
+    :param lamda: eligibility-trace decay λ
+    :param kappa: κ of the overshooting bound of ObGD
+    :param exploration_initial_eps: ε at the start of ``learn``
+    :param exploration_final_eps: ε after ``exploration_fraction`` of the steps of ``learn``
+    :param exploration_fraction: fraction of the ``total_timesteps`` of ``learn`` over which ε decays
+        linearly (paper: 0.05)
+    :param optimizer: ``"ObGD"``, ``"AdaptiveObGD"``, ``"Adam"`` / ``"SGD"`` (classic ablations) or a class
+    :param optimizer_kwargs: extra optimizer arguments
+    :param layer_norm: LayerNorm before every hidden LeakyReLU
+    :param sparse_init: SparseInit instead of dense LeCun initialization
+    :param normalize_observations: Welford observation normalization
+    :param scale_rewards: reward scaling by the running std of the discounted return trace
+    :param time_feature: append the time feature (``True`` / ``False`` / ``"auto"``); off by default as
+        in the paper's MinAtar / Atari agents
+    :param backend: update backend, ``"auto"``, ``"fused"`` or ``"autograd"``
+    :param num_threads: torch threads during learning
+    :param stats_window_size: episodes averaged in the rollout logs
+    :param tensorboard_log: TensorBoard log directory (None: no TensorBoard)
+    :param policy_kwargs: extra policy arguments (``net_arch``, ``activation_fn``, ``sparsity``,
+        ``features_extractor_class``, ...)
+    :param verbose: 0 no output, 1 info, 2 debug
+    :param seed: random seed
+    :param device: torch device (``"cpu"`` recommended)
+    :param _init_setup_model: build the network at creation
+    :param kwargs: nothing else is accepted: an unknown keyword raises a ``TypeError`` with a "did you mean"
+        hint (``lambda`` → ``lamda``, ``ent_coef`` → ``entropy_coef``, ...)
+    """
 
-
-class StreamSARSA(StreamQ):
-    watkins_cut = False
+    watkins_cut: ClassVar[bool] = False
     #: the action chosen for the next step (with its non-greedy flag) by the last update, if any
     _next_action: tuple[int, bool] | None = None
+
+    def __init__(
+        self,
+        policy: str | type[StreamQPolicy],
+        env: GymEnv | str | None,
+        learning_rate: float | Schedule = 1.0,
+        gamma: float = 0.99,
+        lamda: float = 0.8,
+        kappa: float = 2.0,
+        exploration_initial_eps: float = 1.0,
+        exploration_final_eps: float = 0.01,
+        exploration_fraction: float = 0.05,
+        optimizer: str | type[torch.optim.Optimizer] = "ObGD",
+        optimizer_kwargs: dict[str, Any] | None = None,
+        layer_norm: bool = True,
+        sparse_init: bool = True,
+        normalize_observations: bool = True,
+        scale_rewards: bool = True,
+        time_feature: bool | str = False,
+        backend: str = "auto",
+        num_threads: int | None = 1,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: torch.device | str = "cpu",
+        _init_setup_model: bool = True,
+        **kwargs: Any,
+    ) -> None:
+        super().__init__(
+            policy,
+            env,
+            learning_rate=learning_rate,
+            gamma=gamma,
+            lamda=lamda,
+            kappa=kappa,
+            exploration_initial_eps=exploration_initial_eps,
+            exploration_final_eps=exploration_final_eps,
+            exploration_fraction=exploration_fraction,
+            optimizer=optimizer,
+            optimizer_kwargs=optimizer_kwargs,
+            layer_norm=layer_norm,
+            sparse_init=sparse_init,
+            normalize_observations=normalize_observations,
+            scale_rewards=scale_rewards,
+            time_feature=time_feature,
+            backend=backend,
+            num_threads=num_threads,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            policy_kwargs=policy_kwargs,
+            verbose=verbose,
+            seed=seed,
+            device=device,
+            _init_setup_model=_init_setup_model,
+            **kwargs,
+        )
 
     def _reset_traces(self) -> None:
         super()._reset_traces()
@@ -59,26 +149,3 @@ class StreamSARSA(StreamQ):
         if not done:
             self._next_action = next_action
         return float(q_next[next_action[0]])
-
-    def learn(
-        self: SelfStreamSARSA,
-        total_timesteps: int,
-        callback: MaybeCallback = None,
-        log_interval: int | None = 10,
-        tb_log_name: str = "StreamSARSA",
-        reset_num_timesteps: bool = True,
-        progress_bar: bool = False,
-    ) -> SelfStreamSARSA:
-        return super().learn(
-            total_timesteps=total_timesteps,
-            callback=callback,
-            log_interval=log_interval,
-            tb_log_name=tb_log_name,
-            reset_num_timesteps=reset_num_timesteps,
-            progress_bar=progress_bar,
-        )
-
-
-# The constructor is StreamQ's: document the same parameters.
-assert StreamQ.__doc__ is not None
-StreamSARSA.__doc__ = _SARSA_SUMMARY + StreamQ.__doc__[StreamQ.__doc__.index("    :param policy:") :]

@@ -47,14 +47,11 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 
 from sb3_stream.common.base import StreamAlgorithm, is_finite
 from sb3_stream.common.learner import ValueLearner
-from sb3_stream.common.learners import make_value_learner
 from sb3_stream.common.normalize import NonFiniteInputError
+from sb3_stream.learners import make_value_learner
 from sb3_stream.stream_td.policies import CnnValuePolicy, MlpPolicy, StreamValuePolicy
 
 SelfStreamTD = TypeVar("SelfStreamTD", bound="StreamTD")
-
-#: per-update statistics logged as ``train/<key>`` (means between two log dumps)
-_STATISTICS = ("abs_td_error", "scaled_fraction", "step_scale")
 
 #: A cumulant: ``None`` (the reward), an index into the raw next observation, or ``f(raw_next_obs, reward, info)``.
 Cumulant = int | Callable[[np.ndarray, float, dict[str, Any]], float] | None
@@ -320,14 +317,13 @@ class StreamTD(StreamAlgorithm):
             self._raise_divergence(info.delta, info.trace_norm)
         self.last_prediction = (target - info.delta) * self._cumulant_scale()
         self._n_updates += 1
-        self._step_stats.add_row(_STATISTICS, (abs(info.delta), float(info.scale < 1.0), info.scale))
 
     def learn(
         self: SelfStreamTD,
         total_timesteps: int,
         callback: MaybeCallback = None,
         log_interval: int | None = 10,
-        tb_log_name: str = "StreamTD",
+        tb_log_name: str | None = None,
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfStreamTD:
