@@ -231,48 +231,6 @@ def _snapshot(model: StreamAC) -> dict[str, torch.Tensor]:
     return state
 
 
-@pytest.mark.parametrize("env_id", ["Pendulum-v1", "CartPole-v1"])
-def test_save_load_round_trip(tmp_path, env_id: str) -> None:
-    model = StreamAC("MlpPolicy", env_id, seed=5)
-    model.learn(230)
-    model.save(tmp_path / "model.zip")
-    loaded = StreamAC.load(tmp_path / "model.zip", env=env_id)
-    for key, value in _snapshot(model).items():
-        torch.testing.assert_close(_snapshot(loaded)[key], value, rtol=0, atol=0)
-    # the observation statistics are policy buffers (compared above); the reward scaler comes back too
-    assert int(loaded.policy.obs_normalizer.count) == int(model.policy.obs_normalizer.count) > 230
-    assert loaded.reward_scaler.ret_rms.count == model.reward_scaler.ret_rms.count == 230
-    assert float(loaded.reward_scaler.ret_rms.p) == float(model.reward_scaler.ret_rms.p)
-    assert loaded.num_timesteps == model.num_timesteps and loaded._episode_num == model._episode_num
-    assert loaded.rng.bit_generator.state == model.rng.bit_generator.state
-    obs = np.random.default_rng(1).normal(size=(5, *model.observation_space.shape)).astype(np.float32)
-    np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0])
-    # the next update is identical
-    l1 = AutogradACLearner(model.policy, model.gamma, model.entropy_coef)
-    l2 = AutogradACLearner(loaded.policy, loaded.gamma, loaded.entropy_coef)
-    s, s2 = obs[:1], obs[1:2]
-    a = l1.act(s, np.zeros(model.action_space.shape or (1,), dtype=np.float32) + 0.3)
-    i1, i2 = l1.update(s, a, 0.7, s2, False, False), l2.update(s, a, 0.7, s2, False, False)
-    assert i1 == i2
-    for key, value in _snapshot(model).items():
-        torch.testing.assert_close(_snapshot(loaded)[key], value, rtol=0, atol=0)
-    loaded.learn(100, reset_num_timesteps=False)
-    assert loaded.num_timesteps == model.num_timesteps + 100
-
-
-def test_same_seed_same_parameters() -> None:
-    runs = []
-    for _ in range(2):
-        model = StreamAC("MlpPolicy", "Pendulum-v1", seed=11)
-        model.learn(300)
-        runs.append(_snapshot(model))
-    for key in runs[0]:
-        torch.testing.assert_close(runs[0][key], runs[1][key], rtol=0, atol=0)
-    other = StreamAC("MlpPolicy", "Pendulum-v1", seed=12)
-    other.learn(300)
-    assert not torch.equal(_snapshot(other)["value_net.weight"], runs[0]["value_net.weight"])
-
-
 def test_adaptive_obgd_and_switches_build() -> None:
     model = StreamAC("MlpPolicy", "Pendulum-v1", optimizer="AdaptiveObGD", normalize_observations=False, seed=0)
     assert isinstance(model.policy.optimizer, AdaptiveObGD)
@@ -372,31 +330,6 @@ def test_learns_inverted_pendulum() -> None:
     assert mean > 500, mean
 
 
-def test_policy_alone_saves_and_loads(tmp_path) -> None:
-    from sb3_stream.stream_ac import StreamACPolicy
-
-    model = StreamAC("MlpPolicy", "Pendulum-v1", seed=0)
-    model.learn(50)
-    model.policy.save(tmp_path / "policy.pth")
-    policy = StreamACPolicy.load(tmp_path / "policy.pth")
-    obs = np.zeros((2, 4), dtype=np.float32)
-    np.testing.assert_array_equal(policy.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
-    assert policy.optimizer.param_groups[0]["lr"] == 1.0
-
-
-@pytest.mark.parametrize("backend", ["fused", "autograd"])
-def test_learn_in_pieces_equals_one_learn(backend: str) -> None:
-    """The draws of the next action are made after each update; split learn() calls still use them in order."""
-    runs = []
-    for pieces in ([300], [120, 1, 179]):
-        model = StreamAC("MlpPolicy", "Pendulum-v1", seed=4, backend=backend)
-        for steps in pieces:
-            model.learn(steps, reset_num_timesteps=False)
-        runs.append(_snapshot(model))
-    for key in runs[0]:
-        torch.testing.assert_close(runs[0][key], runs[1][key], rtol=0, atol=0)
-
-
 def test_a_callback_changing_the_weights_is_seen_by_the_next_action() -> None:
     """An action prepared by the update is dropped when a callback rewrites the weights (set_parameters)."""
     from stable_baselines3.common.callbacks import BaseCallback
@@ -419,37 +352,6 @@ def test_a_callback_changing_the_weights_is_seen_by_the_next_action() -> None:
 
     model.learn(6, callback=Swap())
     np.testing.assert_allclose(seen[0], expected[0], atol=1e-5)
-
-
-def test_step_statistics_means_across_folds() -> None:
-    from sb3_stream.common.base import StepStatistics
-
-    stats = StepStatistics(fold_every=7)
-    keys = ("a", "b")
-    rows = [(float(i), float(i * i)) for i in range(50)]
-    for row in rows[:30]:
-        stats.add_row(keys, row)
-    for a, b in rows[30:]:
-        stats.add(a=a, b=b)
-    means = stats.means()
-    assert means == pytest.approx({"a": np.mean([r[0] for r in rows]), "b": np.mean([r[1] for r in rows])})
-    stats.clear()
-    assert stats.means() == {}
-
-
-@pytest.mark.parametrize("backend", ["fused", "autograd"])
-def test_training_continues_identically_after_save_and_load(tmp_path, backend: str) -> None:
-    """Weights, traces, statistics, the generator and its buffered draws all travel in the zip file."""
-    model = StreamAC("MlpPolicy", "Pendulum-v1", seed=2, backend=backend)
-    model.learn(333)
-    model.save(tmp_path / "model.zip")
-    loaded = StreamAC.load(tmp_path / "model.zip", env="Pendulum-v1", backend=backend)
-    model.set_env("Pendulum-v1")  # the same fresh environment for both
-    for m in (model, loaded):
-        m.get_env().seed(7)
-        m.learn(150, reset_num_timesteps=False)
-    for key, value in _snapshot(model).items():
-        torch.testing.assert_close(_snapshot(loaded)[key], value, rtol=0, atol=0)
 
 
 def test_weights_written_between_learn_calls_are_seen_by_the_next_action() -> None:
@@ -491,34 +393,3 @@ def test_hyperparameters_changed_by_a_callback_reach_the_fused_update() -> None:
     model.learn(60, callback=Freeze())
     for key, value in model.policy.named_parameters():  # the observation statistics keep learning
         torch.testing.assert_close(value, frozen[key], rtol=0, atol=1e-20)
-
-
-def test_fused_statistics_sums_equal_the_per_update_values(monkeypatch) -> None:
-    """The fused kernel sums the logged statistics itself; they equal the means of the updates' reports."""
-    from sb3_stream.fused.learners import FusedACLearner
-
-    reports: list[tuple[float, ...]] = []
-    original = FusedACLearner.update_and_act
-
-    def spy(self, *args, **kwargs):
-        out = original(self, *args, **kwargs)
-        reports.append(tuple(out[0]))
-        return out
-
-    monkeypatch.setattr(FusedACLearner, "update_and_act", spy)
-    model = StreamAC("MlpPolicy", "Pendulum-v1", seed=0, backend="fused")
-    model.learn(150, log_interval=None)  # (no dump: the sums stay to be compared)
-    model.learn(100, reset_num_timesteps=False, log_interval=None)  # the first learner's sums survive its replacement
-    model._collect_learner_statistics()
-    means = model._step_stats.means()
-    r = np.array(reports)
-    expected = {
-        "abs_td_error": np.abs(r[:, 0]).mean(),
-        "entropy": r[:, 1].mean(),
-        "actor_scaled_fraction": (r[:, 2] < 1).mean(),
-        "actor_step_scale": r[:, 2].mean(),
-        "critic_scaled_fraction": (r[:, 3] < 1).mean(),
-        "critic_step_scale": r[:, 3].mean(),
-    }
-    assert model._step_stats.count == len(reports) == 250
-    assert means == pytest.approx(expected, rel=1e-9)

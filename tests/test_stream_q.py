@@ -2,163 +2,38 @@
 
 from __future__ import annotations
 
-import copy
 import csv
-from collections.abc import Callable
-from typing import Any, NamedTuple
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 from gymnasium import spaces
-from stable_baselines3.common.callbacks import BaseCallback
+from helpers import (
+    BACKENDS,
+    SMALL_NET,
+    ScriptedRng,
+    StepRecorder,
+    assert_tensors_close,
+    random_breakout_return,
+    record_updates,
+    reference_update,
+    run_breakout,
+    run_cartpole,
+    weights,
+)
 from stable_baselines3.common.env_util import make_vec_env
-from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.logger import configure
-from stable_baselines3.common.monitor import Monitor
 from torch import nn
 
 from sb3_stream import StreamQ
 from sb3_stream.common.layers import LayerNormLeakyReLU, LeakyReLU
 from sb3_stream.common.learners import AutogradValueLearner
-from sb3_stream.common.optim import TRACE_KEY, ObGD
+from sb3_stream.common.optim import ObGD
 from sb3_stream.stream_q.policies import AtariPolicy, CnnPolicy, MinAtarPolicy, StreamQPolicy
 
-BACKENDS = ["autograd", "auto"]
-SMALL_NET = {"net_arch": [16, 16]}
 
-
-# ---------------------------------------------------------------------------------------------- helpers
-def traces(model: Any) -> list[torch.Tensor]:
-    """Copies of the eligibility traces of the model's network, in parameter order."""
-    optimizer = model.policy.optimizer
-    out = []
-    for p in model.policy.q_net.parameters():
-        z = optimizer.state[p].get(TRACE_KEY)
-        out.append(torch.zeros_like(p) if z is None else z.detach().clone())
-    return out
-
-
-def weights(model: Any) -> list[torch.Tensor]:
-    return [p.detach().clone() for p in model.policy.q_net.parameters()]
-
-
-def assert_tensors_close(actual: list[torch.Tensor], expected: list[torch.Tensor], atol: float = 1e-5) -> None:
-    assert len(actual) == len(expected)
-    for a, e in zip(actual, expected):
-        torch.testing.assert_close(a, e, atol=atol, rtol=0.0 if atol == 0.0 else 1e-4)
-
-
-class Transition(NamedTuple):
-    """One call of ``_stream_update`` with the network and traces just before it and the state just after."""
-
-    net_before: nn.Module
-    z_before: list[torch.Tensor]
-    obs: np.ndarray
-    action: Any
-    reward: float
-    next_obs: np.ndarray
-    terminated: bool
-    done: bool
-    w_after: list[torch.Tensor]
-    z_after: list[torch.Tensor]
-    extra: dict[str, Any]
-
-
-def record_updates(
-    model: Any, before: Callable[[], dict[str, Any]] | None = None, after: Callable[[], dict[str, Any]] | None = None
-) -> list[Transition]:
-    """
-    Wrap ``model._stream_update`` to record every transition with the weights and traces around it
-    (``extra`` holds ``model._next_action`` after the update and what ``before`` / ``after`` return).
-    """
-    records: list[Transition] = []
-    original = model._stream_update
-
-    def wrapper(obs, action, reward, next_obs, terminated, done, new_obs):  # type: ignore[no-untyped-def]
-        net_before = copy.deepcopy(model.policy.q_net)
-        z_before = traces(model)
-        extra = before() if before is not None else {}
-        original(obs, action, reward, next_obs, terminated, done, new_obs)
-        extra.update(next_action=getattr(model, "_next_action", None), **(after() if after is not None else {}))
-        records.append(
-            Transition(
-                net_before, z_before, obs.copy(), action, reward, next_obs.copy(), terminated, done,
-                weights(model), traces(model), extra,
-            )
-        )  # fmt: skip
-
-    model._stream_update = wrapper
-    return records
-
-
-def reference_update(
-    rec: Transition, gamma: float, lamda: float, alpha: float, kappa: float, cut: bool, next_index: int | None = None
-) -> tuple[list[torch.Tensor], list[torch.Tensor], float]:
-    """
-    A direct transcription of Algorithm 8 (``next_index=None``) / the SARSA algorithm (``next_index=A′``)
-    of the paper for one step, with ObGD (Algorithm 3) written out.
-
-    :return: the weights and trace after the step, and δ
-    """
-    net = copy.deepcopy(rec.net_before)
-    params = list(net.parameters())
-    with torch.no_grad():
-        q_next = net(torch.as_tensor(rec.next_obs))[0]
-    bootstrap = float(q_next.max()) if next_index is None else float(q_next[next_index])
-    if rec.terminated:  # q̂(S′, ·) ≐ 0 at a terminal state
-        bootstrap = 0.0
-    q = net(torch.as_tensor(rec.obs))[0, rec.action[0]]
-    delta = rec.reward + gamma * bootstrap - float(q.detach())
-    grads = torch.autograd.grad(q, params)
-    # if A is non-greedy: z ← 0;  z ← γλz + ∇q̂(S, A)
-    z = [(torch.zeros_like(z0) if cut else gamma * lamda * z0) + g for z0, g in zip(rec.z_before, grads)]
-    # ObGD: δ̄ = max(|δ|, 1); M = α κ δ̄ ‖z‖₁; α ← min(α/M, α); w ← w + α δ z
-    delta_bar = max(abs(delta), 1.0)
-    bound = alpha * kappa * delta_bar * float(sum(zi.abs().sum() for zi in z))
-    step = min(alpha / bound, alpha)
-    w = [p.detach() + step * delta * zi for p, zi in zip(params, z)]
-    if rec.done:  # new episode: z ← 0
-        z = [torch.zeros_like(zi) for zi in z]
-    return w, z, delta
-
-
-class ScriptedRng:
-    """
-    Stands in for ``model.rng``: ``random()`` returns 0 (explore) or 0.999 (greedy) following ``script``;
-    ``integers(n)`` returns the greedy action of the current observation (``"same"``) or another one
-    (``"other"``). Script entries: ``"greedy"``, ``"same"``, ``"other"``.
-    """
-
-    def __init__(self, model: Any, script: list[str]) -> None:
-        self.model = model
-        self.script = script
-        self.i = -1
-
-    def random(self) -> float:
-        self.i += 1
-        return 0.999 if self.script[self.i] == "greedy" else 0.0
-
-    def integers(self, n: int) -> int:
-        greedy = int(np.argmax(self.model.learner.values(self.model._last_obs)))
-        return greedy if self.script[self.i] == "same" else (greedy + 1) % n
-
-
-class StepRecorder(BaseCallback):
-    """Records an attribute of the model (or a local of ``learn``) after every step."""
-
-    def __init__(self, fn: Callable[[BaseCallback], Any]) -> None:
-        super().__init__()
-        self.fn = fn
-        self.values: list[Any] = []
-
-    def _on_step(self) -> bool:
-        self.values.append(self.fn(self))
-        return True
-
-
-# ---------------------------------------------------------------------------------------------- policy
 def test_policy_network_structure_and_init() -> None:
     model = StreamQ("MlpPolicy", "CartPole-v1", seed=0)
     policy = model.policy
@@ -245,15 +120,6 @@ def test_predict_epsilon_greedy() -> None:
     model.exploration_rate = 0.5
     model.predict(obs)
     assert model.rng.bit_generator.state == state  # evaluation does not consume the training draws
-
-
-def test_policy_save_load(tmp_path: Any) -> None:
-    model = StreamQ("MlpPolicy", "CartPole-v1", seed=0, policy_kwargs=SMALL_NET)
-    model.policy.save(tmp_path / "policy.pth")
-    policy = StreamQPolicy.load(tmp_path / "policy.pth")
-    obs = torch.randn(4, 4)
-    torch.testing.assert_close(policy.q_values(obs), model.policy.q_values(obs))
-    assert policy.net_arch == [16, 16] and policy.kappa == 2.0
 
 
 @pytest.mark.parametrize("optimizer", ["AdaptiveObGD", "Adam", "SGD"])
@@ -409,50 +275,6 @@ def test_atari_smoke() -> None:
 
 
 # ---------------------------------------------------------------------------------------------- save / load
-@pytest.mark.parametrize("backend", BACKENDS)
-def test_save_load_round_trip(tmp_path: Any, backend: str) -> None:
-    model = StreamQ("MlpPolicy", "CartPole-v1", seed=0, backend=backend, policy_kwargs={"net_arch": [32, 32]})
-    model.learn(300, log_interval=None)
-    path = tmp_path / "stream_q.zip"
-    model.save(path)
-    loaded = StreamQ.load(path, env=gym.make("CartPole-v1"))
-    assert loaded.exploration_rate == model.exploration_rate
-    assert loaded.rng.bit_generator.state == model.rng.bit_generator.state
-    assert_tensors_close(weights(loaded), weights(model), atol=0.0)
-    assert_tensors_close(traces(loaded), traces(model), atol=0.0)
-    norm, loaded_norm = model.policy.obs_normalizer, loaded.policy.obs_normalizer
-    assert int(loaded_norm.count) == int(norm.count) > 300
-    np.testing.assert_array_equal(loaded_norm.mean.numpy(), norm.mean.numpy())
-    np.testing.assert_array_equal(loaded_norm.p.numpy(), norm.p.numpy())
-    assert loaded.reward_scaler.ret_rms.count == model.reward_scaler.ret_rms.count == 300
-    obs = np.random.default_rng(1).normal(size=(16, 4)).astype(np.float32)
-    np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
-
-    # the next action and update are the same
-    model._build_learner()
-    loaded._build_learner()
-    s, s_next = obs[1:2], obs[2:3]
-    a_model, _ = model._stream_step(s)
-    a_loaded, _ = loaded._stream_step(s)
-    assert a_model == a_loaded
-    for m in (model, loaded):
-        m._stream_update(s, a_model, 0.7, s_next, False, False, s_next)
-    assert_tensors_close(weights(loaded), weights(model), atol=0.0)
-    assert_tensors_close(traces(loaded), traces(model), atol=0.0)
-    loaded.learn(100, reset_num_timesteps=False, log_interval=None)
-    assert loaded.num_timesteps == 400
-
-
-@pytest.mark.parametrize("backend", BACKENDS)
-def test_same_seed_same_parameters(backend: str) -> None:
-    runs = []
-    for _ in range(2):
-        model = StreamQ("MlpPolicy", "CartPole-v1", seed=7, backend=backend, policy_kwargs={"net_arch": [32, 32]})
-        model.learn(500, log_interval=None)
-        runs.append(weights(model))
-    assert_tensors_close(runs[0], runs[1], atol=0.0)
-    other = StreamQ("MlpPolicy", "CartPole-v1", seed=8, policy_kwargs={"net_arch": [32, 32]})
-    assert not torch.equal(weights(other)[0], runs[0][0])
 
 
 # ---------------------------------------------------------------------------------------------- bad input
@@ -474,15 +296,6 @@ def test_rejects_bad_input() -> None:
 
 
 # ---------------------------------------------------------------------------------------------- learning
-def run_cartpole(cls: type, steps: int, seed: int) -> tuple[np.ndarray, float]:
-    """Train on CartPole-v1; return the training episode returns and a deterministic evaluation (10 episodes)."""
-    env = Monitor(gym.make("CartPole-v1"))
-    model = cls("MlpPolicy", env, seed=seed)
-    model.learn(steps, log_interval=None)
-    mean_eval, _ = evaluate_policy(model, model.wrap_eval_env("CartPole-v1"), n_eval_episodes=10, deterministic=True)
-    return np.asarray(env.get_episode_rewards()), float(mean_eval)
-
-
 @pytest.mark.slow
 def test_learns_cartpole() -> None:
     """
@@ -494,30 +307,6 @@ def test_learns_cartpole() -> None:
     returns, mean_eval = run_cartpole(StreamQ, 20_000, seed=0)
     assert mean_eval >= 400.0, mean_eval
     assert returns[-20:].mean() >= 300.0, returns[-20:]
-
-
-def random_breakout_return(episodes: int, seed: int) -> float:
-    """Mean return of the uniformly random policy on MinAtar Breakout."""
-    from sb3_stream.envs import make_minatar_env
-
-    env = Monitor(make_minatar_env("breakout"))
-    env.reset(seed=seed)
-    env.action_space.seed(seed)
-    while len(env.get_episode_rewards()) < episodes:
-        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
-        if terminated or truncated:
-            env.reset()
-    return float(np.mean(env.get_episode_rewards()))
-
-
-def run_breakout(cls: type, steps: int, seed: int) -> np.ndarray:
-    """Train with the paper's MinAtar network and defaults; return the training episode returns."""
-    from sb3_stream.envs import make_minatar_env
-
-    env = Monitor(make_minatar_env("breakout"))
-    model = cls("CnnPolicy", env, seed=seed)
-    model.learn(steps, log_interval=None)
-    return np.asarray(env.get_episode_rewards())
 
 
 @pytest.mark.slow

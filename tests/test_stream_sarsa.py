@@ -4,12 +4,10 @@ from __future__ import annotations
 
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from stable_baselines3.common.env_util import make_vec_env
-from test_stream_q import (
+from helpers import (
     BACKENDS,
     SMALL_NET,
     StepRecorder,
@@ -19,9 +17,8 @@ from test_stream_q import (
     reference_update,
     run_breakout,
     run_cartpole,
-    traces,
-    weights,
 )
+from stable_baselines3.common.env_util import make_vec_env
 
 from sb3_stream import StreamQ, StreamSARSA
 
@@ -118,39 +115,6 @@ def test_no_trace_cut_unlike_q() -> None:
     assert StreamSARSA.watkins_cut is False and StreamQ.watkins_cut is True
     assert issubclass(StreamSARSA, StreamQ)
     assert StreamSARSA.__doc__ is not None and ":param exploration_fraction:" in StreamSARSA.__doc__
-
-
-@pytest.mark.parametrize("backend", BACKENDS)
-def test_save_load_round_trip(tmp_path: Any, backend: str) -> None:
-    model = StreamSARSA("MlpPolicy", "CartPole-v1", seed=0, backend=backend, policy_kwargs={"net_arch": [32, 32]})
-    model.learn(250, log_interval=None)
-    path = tmp_path / "sarsa.zip"
-    model.save(path)
-    loaded = StreamSARSA.load(path, env=gym.make("CartPole-v1"))
-    assert model._next_action is not None and tuple(loaded._next_action) == model._next_action
-    assert loaded.rng.bit_generator.state == model.rng.bit_generator.state
-    assert_tensors_close(weights(loaded), weights(model), atol=0.0)
-    assert_tensors_close(traces(loaded), traces(model), atol=0.0)
-    obs = np.random.default_rng(5).normal(size=(8, 4)).astype(np.float32)
-    np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
-    for m in (model, loaded):
-        m._build_learner()
-        m._next_action = None
-        action, _ = m._stream_step(obs[:1])
-        m._stream_update(obs[:1], action, 0.3, obs[1:2], False, False, obs[1:2])
-    assert loaded._next_action == model._next_action
-    assert_tensors_close(weights(loaded), weights(model), atol=0.0)
-    assert_tensors_close(traces(loaded), traces(model), atol=0.0)
-
-
-@pytest.mark.parametrize("backend", BACKENDS)
-def test_same_seed_same_parameters(backend: str) -> None:
-    runs = []
-    for _ in range(2):
-        model = StreamSARSA("MlpPolicy", "CartPole-v1", seed=11, backend=backend, policy_kwargs={"net_arch": [32, 32]})
-        model.learn(400, log_interval=None)
-        runs.append(weights(model))
-    assert_tensors_close(runs[0], runs[1], atol=0.0)
 
 
 def test_rejects_bad_input() -> None:

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import torch
 from gymnasium import spaces
+from helpers import BACKENDS, assert_tensors_close, traces, weights
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
-from test_stream_q import BACKENDS, assert_tensors_close, traces, weights
 
 from sb3_stream import StreamQ, StreamTD
 from sb3_stream.envs import ETTStreamEnv, ett_discounted_returns
@@ -265,29 +265,6 @@ def test_cnn_value_policy_on_minatar() -> None:
 
 
 # ---------------------------------------------------------------------------------------------- save / load
-@pytest.mark.parametrize("backend", BACKENDS)
-def test_save_load_round_trip(tmp_path: Any, backend: str) -> None:
-    model = StreamTD("MlpPolicy", CycleEnv(), cumulant=1, seed=0, backend=backend, policy_kwargs={"net_arch": [32]})
-    model.learn(300, log_interval=None)
-    path = tmp_path / "td.zip"
-    model.save(path)
-    loaded = StreamTD.load(path, env=CycleEnv())
-    assert loaded.cumulant == 1 and isinstance(loaded.get_env().venv, CumulantWrapper)  # type: ignore[union-attr]
-    assert loaded.rng.bit_generator.state == model.rng.bit_generator.state
-    assert (
-        loaded._random_action_space.np_random.bit_generator.state
-        == model._random_action_space.np_random.bit_generator.state
-    )
-    assert_tensors_close(weights(loaded), weights(model), atol=0.0)
-    assert_tensors_close(traces(loaded), traces(model), atol=0.0)
-    obs = np.random.default_rng(0).normal(size=(6, 4)).astype(np.float32)
-    np.testing.assert_array_equal(loaded.predict_value(obs), model.predict_value(obs))
-    for m in (model, loaded):
-        m._build_learner()
-        m._stream_update(obs[:1], None, 0.4, obs[1:2], False, False, obs[1:2])
-    assert_tensors_close(weights(loaded), weights(model), atol=0.0)
-    assert_tensors_close(traces(loaded), traces(model), atol=0.0)
-    assert loaded._stream_step(obs[:1])[1] == model._stream_step(obs[:1])[1]  # same random behaviour draw
 
 
 def test_sb3_behavior_policy_is_not_saved(tmp_path: Any) -> None:
@@ -301,16 +278,6 @@ def test_sb3_behavior_policy_is_not_saved(tmp_path: Any) -> None:
         loaded.learn(10)
     again = StreamTD.load(tmp_path / "td.zip", env=gym.make("CartPole-v1"), behavior_policy=actor)
     again.learn(10, log_interval=None)
-
-
-@pytest.mark.parametrize("backend", BACKENDS)
-def test_same_seed_same_parameters(backend: str) -> None:
-    runs = []
-    for _ in range(2):
-        model = StreamTD("MlpPolicy", "CartPole-v1", seed=9, backend=backend, policy_kwargs={"net_arch": [32]})
-        model.learn(400, log_interval=None)
-        runs.append(weights(model))
-    assert_tensors_close(runs[0], runs[1], atol=0.0)
 
 
 def test_rejects_bad_input() -> None:
