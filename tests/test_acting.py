@@ -10,13 +10,30 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from gymnasium import spaces
 import pytest
 import torch
 from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
 from stable_baselines3.common.evaluation import evaluate_policy
 
 from sb3_stream import StreamAC, StreamQ, StreamSARSA, StreamTD, TimeFeature
+from sb3_stream.common.learner import ACLearner, ActionDraws
 from sb3_stream.common.normalize import NonFiniteInputError
+from sb3_stream.learners import make_ac_learner
+
+
+class FixedDraws(ActionDraws):
+    """The same standard draws for every action."""
+
+    def __init__(self, row: list[float]) -> None:
+        super().__init__(np.random.default_rng(0), len(row), gaussian=True)
+        self.row = np.asarray(row, dtype=np.float64)
+
+    def peek(self) -> np.ndarray:
+        return self.row
+
+    def advance(self) -> None:
+        pass
 
 
 class CompareWithTrainingPath(BaseCallback):
@@ -28,23 +45,31 @@ class CompareWithTrainingPath(BaseCallback):
     def __init__(self) -> None:
         super().__init__()
         self.checked = 0
+        #: learners of the model's policy (same backend) acting with fixed draws, by draw value
+        self.fixed: dict[float, ACLearner] = {}
+
+    def _fixed_learner(self, model: StreamAC, u: float) -> ACLearner:
+        if u not in self.fixed:
+            draws = FixedDraws([u] * model._action_dim)
+            self.fixed[u] = make_ac_learner(model.policy, model.gamma, model.entropy_coef, draws, model.backend)[0]
+        return self.fixed[u]
 
     def _on_step(self) -> bool:
         model: Any = self.model
         raw, normalized = model._last_obs, model._last_input
         learner = model.learner
         if isinstance(model, StreamAC):
-            if model._continuous:
-                low, high = model.action_space.low, model.action_space.high
-                mean = learner.act(normalized, np.zeros(model._action_dim))  # the training path, no noise
-                expected = np.clip(mean, low, high)
-                np.testing.assert_allclose(model.predict(raw, deterministic=True)[0][0], expected, atol=1e-5)
+            if isinstance(model.action_space, spaces.Box):
+                # the training path with zero noise: the mean, clipped for the env
+                _, expected = self._fixed_learner(model, 0.0).act(normalized)
+                np.testing.assert_allclose(model.predict(raw, deterministic=True)[0], expected, atol=1e-5)
             else:
                 with torch.no_grad():
                     probs = model.policy.get_distribution(torch.as_tensor(raw)).distribution.probs[0].double()
                 cdf = probs.cumsum(0).numpy()
                 for u in (0.05, 0.5, 0.95):  # the same uniform draw picks the same action on both paths
-                    assert int(learner.act(normalized, np.array([u]))) == min(int(np.searchsorted(cdf, u, "right")), 1)
+                    action, _ = self._fixed_learner(model, u).act(normalized)
+                    assert int(action) == min(int(np.searchsorted(cdf, u, "right")), 1)
         elif isinstance(model, StreamTD):
             expected = learner.values(normalized)[0] * model._cumulant_scale()
             np.testing.assert_allclose(model.predict_value(raw[0]), expected, rtol=1e-5, atol=1e-5)

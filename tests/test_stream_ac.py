@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 
 import gymnasium as gym
@@ -9,7 +10,9 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from sb3_stream.learners.autograd import AutogradACLearner
 from stable_baselines3.common.callbacks import (
+    BaseCallback,
     CheckpointCallback,
     EvalCallback,
     StopTrainingOnMaxEpisodes,
@@ -20,9 +23,9 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_stream import DivergenceError, StreamAC
 from sb3_stream.common.layers import LayerNormLeakyReLU
+from sb3_stream.common.learner import ActionDraws
 from sb3_stream.common.normalize import VecScaleReward, VecTimeFeature
 from sb3_stream.common.optim import TRACE_KEY, AdaptiveObGD, ObGD
-from sb3_stream.stream_ac import AutogradACLearner
 
 
 def _linear_layers(seq: torch.nn.Module) -> list[torch.nn.Linear]:
@@ -91,8 +94,8 @@ def _transcribed_ac_update(
 def test_update_matches_algorithm_7_transcription(alpha: float) -> None:
     model = StreamAC("MlpPolicy", "Pendulum-v1", learning_rate=alpha, seed=3, backend="autograd")
     policy = model.policy
-    learner = AutogradACLearner(policy, gamma=0.99, entropy_coef=0.01)
     rng = np.random.default_rng(0)
+    learner = AutogradACLearner(policy, gamma=0.99, entropy_coef=0.01, draws=ActionDraws(rng, 1, gaussian=True))
     n_theta = len(policy.actor_parameters())
     traces_pi = [torch.zeros_like(p) for p in policy.actor_parameters()]
     traces_v = [torch.zeros_like(p) for p in policy.critic_parameters()]
@@ -100,13 +103,13 @@ def test_update_matches_algorithm_7_transcription(alpha: float) -> None:
     for step in range(8):
         obs = rng.normal(size=(1, 4)).astype(np.float32)
         next_obs = rng.normal(size=(1, 4)).astype(np.float32)
-        action = learner.act(obs, rng.standard_normal(1).astype(np.float32))
+        action, _ = learner.act(obs)
         reward = float(rng.normal() * (0.01 if step % 2 else 10.0))
         terminated = step == 5
         delta, theta, w, traces_pi, traces_v, s_pi, s_v = _transcribed_ac_update(
             policy, obs[0], action, reward, next_obs[0], terminated, 0.99, 0.8, 0.01, traces_pi, traces_v, alpha
         )
-        info = learner.update(obs, action, reward, next_obs, terminated, reset=False)
+        info = learner.update_and_act(obs, action, reward, next_obs, terminated, False, next_obs)
         assert info.delta == pytest.approx(delta, rel=1e-5, abs=1e-6)
         assert info.actor_scale == pytest.approx(s_pi, rel=1e-4)
         assert info.critic_scale == pytest.approx(s_v, rel=1e-4)
@@ -123,14 +126,16 @@ def test_update_matches_algorithm_7_transcription(alpha: float) -> None:
 
 def test_discrete_update_uses_softmax_entropy_and_same_delta() -> None:
     model = StreamAC("MlpPolicy", "CartPole-v1", seed=0, backend="autograd")
-    learner = AutogradACLearner(model.policy, gamma=0.99, entropy_coef=0.01)
+    draws = ActionDraws(np.random.default_rng(0), 1, gaussian=False)
+    learner = AutogradACLearner(model.policy, gamma=0.99, entropy_coef=0.01, draws=draws)
     obs = np.ones((1, 5), dtype=np.float32)
-    action = learner.act(obs, np.array([0.3]))
-    assert action.dtype == np.int64 and action.shape == ()
+    u = float(draws.peek()[0])
+    action, env_action = learner.act(obs)
+    assert action.dtype == np.int64 and action.shape == () and env_action.shape == (1,)
     with torch.no_grad():
         probs = model.policy.get_distribution(torch.as_tensor(obs)).distribution.probs[0]
-    assert int(action) == int(np.searchsorted(np.cumsum(probs.numpy()), 0.3, side="right"))
-    info = learner.update(obs, action, 1.0, obs, terminated=True, reset=True)
+    assert int(action) == int(np.searchsorted(np.cumsum(probs.numpy()), u, side="right"))
+    info = learner.update_and_act(obs, action, 1.0, obs, True, True, obs)
     assert info.entropy == pytest.approx(float(-(probs * probs.log()).sum()), rel=1e-5)
     # terminal: δ = R − v̂(S) computed before the update
     assert math.isfinite(info.delta)
@@ -160,13 +165,13 @@ def test_paper_defaults_and_wrapping() -> None:
 def test_termination_vs_truncation_is_passed_to_the_update(monkeypatch) -> None:
     model = StreamAC("MlpPolicy", gym.make("CartPole-v1", max_episode_steps=6), seed=1, backend="autograd")
     calls = []
-    original = AutogradACLearner.update
+    original = AutogradACLearner.update_and_act
 
-    def spy(self, obs, action, reward, next_obs, terminated, reset, next_act_obs=None):
+    def spy(self, obs, action, reward, next_obs, terminated, reset, next_act_obs):
         calls.append((next_obs.copy(), terminated, reset))
         return original(self, obs, action, reward, next_obs, terminated, reset, next_act_obs)
 
-    monkeypatch.setattr(AutogradACLearner, "update", spy)
+    monkeypatch.setattr(AutogradACLearner, "update_and_act", spy)
     model.learn(60)
     ends = [(t, r) for _, t, r in calls if r]
     assert ends, "episodes must end"
@@ -175,7 +180,6 @@ def test_termination_vs_truncation_is_passed_to_the_update(monkeypatch) -> None:
     for nxt, _ in truncations:
         assert nxt[0, -1] == pytest.approx(0.5)
     assert all(not t for _, t, r in calls if not r)
-    assert all(float(z.abs().sum()) == 0 or True for z in [])
 
 
 def test_sb3_callbacks_progress_bar_and_evaluation(tmp_path) -> None:
@@ -222,13 +226,6 @@ def test_stop_training_on_max_episodes() -> None:
     model = StreamAC("MlpPolicy", "CartPole-v1", seed=0)
     model.learn(10_000, callback=StopTrainingOnMaxEpisodes(max_episodes=3))
     assert model._episode_num == 3
-
-
-def _snapshot(model: StreamAC) -> dict[str, torch.Tensor]:
-    state = {k: v.clone() for k, v in model.policy.state_dict().items()}
-    for i, p in enumerate(model.policy.parameters()):
-        state[f"trace{i}"] = model.policy.optimizer.state[p][TRACE_KEY].clone()
-    return state
 
 
 def test_adaptive_obgd_and_switches_build() -> None:
@@ -330,56 +327,48 @@ def test_learns_inverted_pendulum() -> None:
     assert mean > 500, mean
 
 
-def test_a_callback_changing_the_weights_is_seen_by_the_next_action() -> None:
+def test_a_callback_changing_the_weights_is_seen_by_the_next_action(backend: str) -> None:
     """An action prepared by the update is dropped when a callback rewrites the weights (set_parameters)."""
-    from stable_baselines3.common.callbacks import BaseCallback
-
-    model = StreamAC("MlpPolicy", "Pendulum-v1", seed=0, backend="fused")
-    other = StreamAC("MlpPolicy", "Pendulum-v1", seed=1, backend="fused")
+    model = StreamAC("MlpPolicy", "Pendulum-v1", seed=0, backend=backend)
+    other = StreamAC("MlpPolicy", "Pendulum-v1", seed=1)
     expected: list[np.ndarray] = []
     seen: list[np.ndarray] = []
 
     class Swap(BaseCallback):
         def _on_step(self) -> bool:
-            if self.n_calls == 5:
-                assert model._pending_action is not None  # prepared by the update with the old weights
+            if self.n_calls == 5:  # the update of step 5 prepared the next action with the old weights
                 self.model.set_parameters(other.get_parameters())
-                reference = AutogradACLearner(model.policy, model.gamma, model.entropy_coef)
-                expected.append(reference.act(model._last_obs, model._pending_noise))
+                draws = copy.deepcopy(model.action_draws)
+                reference = AutogradACLearner(model.policy, model.gamma, model.entropy_coef, draws)
+                expected.append(reference.act(model._last_input)[1])
             if self.n_calls == 6:
-                seen.append(self.locals["learner_action"].copy())
+                seen.append(self.locals["actions"].copy())
             return True
 
     model.learn(6, callback=Swap())
     np.testing.assert_allclose(seen[0], expected[0], atol=1e-5)
 
 
-def test_weights_written_between_learn_calls_are_seen_by_the_next_action() -> None:
-    """Without callbacks the prepared action is trusted within one learn() call, never across calls."""
-    from stable_baselines3.common.callbacks import BaseCallback
-
-    model = StreamAC("MlpPolicy", "Pendulum-v1", seed=0, backend="fused")
-    other = StreamAC("MlpPolicy", "Pendulum-v1", seed=1, backend="fused")
+def test_weights_written_between_learn_calls_are_seen_by_the_next_action(backend: str) -> None:
+    model = StreamAC("MlpPolicy", "Pendulum-v1", seed=0, backend=backend)
+    other = StreamAC("MlpPolicy", "Pendulum-v1", seed=1)
     model.learn(5)
-    assert model._pending_action is not None and not model._pending_trusted
     model.set_parameters(other.get_parameters())
-    reference = AutogradACLearner(model.policy, model.gamma, model.entropy_coef)
-    expected = reference.act(model._last_obs, model._pending_noise)
+    reference = AutogradACLearner(model.policy, model.gamma, model.entropy_coef, copy.deepcopy(model.action_draws))
+    expected = reference.act(model._last_input)[1]
     seen: list[np.ndarray] = []
 
     class Record(BaseCallback):
         def _on_step(self) -> bool:
-            seen.append(self.locals["learner_action"].copy())
+            seen.append(self.locals["actions"].copy())
             return True
 
     model.learn(1, callback=Record(), reset_num_timesteps=False)
     np.testing.assert_allclose(seen[0], expected, atol=1e-5)
 
 
-def test_hyperparameters_changed_by_a_callback_reach_the_fused_update() -> None:
-    from stable_baselines3.common.callbacks import BaseCallback
-
-    model = StreamAC("MlpPolicy", "Pendulum-v1", seed=0, backend="fused")
+def test_hyperparameters_changed_by_a_callback_reach_the_update(backend: str) -> None:
+    model = StreamAC("MlpPolicy", "Pendulum-v1", seed=0, backend=backend)
     frozen: dict[str, torch.Tensor] = {}
 
     class Freeze(BaseCallback):
