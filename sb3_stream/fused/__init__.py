@@ -4,8 +4,8 @@ backward passes written straight into the eligibility traces, ObGD / Adaptive Ob
 in place on the torch parameters and on the traces kept in the optimizer state.
 
 Importing this package does not import numba; :func:`fused_available` tells whether the kernels can run,
-and the factories return ``(None, reason)`` for anything they do not support, so that the algorithms
-fall back to their autograd learners.
+and the learners raise :class:`UnsupportedNetwork` with the reason for anything they do not support, so that
+:mod:`sb3_stream.learners` falls back to the autograd learners.
 """
 
 from sb3_stream.fused.learners import (
@@ -14,8 +14,6 @@ from sb3_stream.fused.learners import (
     compile_seconds,
     fused_available,
     fused_unavailable_reason,
-    make_fused_ac_learner,
-    make_fused_value_learner,
     warmup,
 )
 from sb3_stream.fused.network import UnsupportedNetwork, leaf_modules
@@ -28,7 +26,5 @@ __all__ = [
     "fused_available",
     "fused_unavailable_reason",
     "leaf_modules",
-    "make_fused_ac_learner",
-    "make_fused_value_learner",
     "warmup",
 ]

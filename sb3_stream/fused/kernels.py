@@ -1,19 +1,22 @@
 """
 Numba kernels of the fused learner backend.
 
-A network is described by a *program*: one ``int64`` array holding a header, one record per layer and
-one row per parameter tensor with the raw addresses of the parameter, its eligibility trace (and, for
-Adaptive ObGD, its second moment and step counter). The kernels read and write those tensors in place
-through the addresses, so the torch modules and the optimizer state see every update and a kernel call
-costs one argument per network instead of one per tensor. A float32 *workspace* (also addressed from
-the header) holds two activation slots (forward passes, with the LayerNorm outputs and the convolution
-patches, cached for the backward pass), the gradients of the activations, the per-layer constants
-(LeakyReLU slope, LayerNorm ε) and scratch space for the gradients of convolution kernels.
+A network is described by a *program* (layout in :mod:`sb3_stream.fused.layout`): one ``int64`` array holding a
+header, one record per layer and one row per parameter tensor with the raw addresses of the parameter, its
+eligibility trace (and, for Adaptive ObGD, its second moment and step counter) and the description of its
+gradient. The kernels read and write those tensors in place through the addresses, so the torch modules and the
+optimizer state see every update and a kernel call costs one argument per network instead of one per tensor. A
+float32 *workspace* (also addressed from the header) holds two activation slots (forward passes, with the
+LayerNorm outputs and the convolution patches, cached for the backward pass), the gradients of the activations,
+the per-layer constants (LeakyReLU slope, LayerNorm ε) and scratch space for the gradients of convolution kernels.
+A float64 *hyperparameter block* (addressed from the header, filled by the learners from the optimizer group)
+holds α, κ, γλ and the Adaptive ObGD constants; the header names the optimizer of the network.
 
 Every parameter gradient has the form ``d ⊗ x`` (a linear layer's weight: output gradient ⊗ input; a
 bias: ``[1] ⊗`` output gradient; a convolution kernel: ``[1] ⊗`` its gradient computed into scratch), so one
-pair of loops serves all of them. An update runs in two phases, so that nothing is written when δ or a
-bound is not finite:
+pair of loops per optimizer serves all of them: a layer kind only needs its forward pass and the backward pass
+of its activations (and scratch). An update runs in two phases, so that nothing is written when δ or a bound is
+not finite:
 
 1. backward pass: gradients of the activations, and the L1 norm of the *new* trace ``γλz + d ⊗ x`` (or of
    the Adaptive ObGD direction) computed without writing it;
@@ -28,9 +31,6 @@ Fast math is limited to two LLVM flags: ``contract`` (fused multiply-add) everyw
 divergence checks stay exact) nor approximates a function; they change the rounding at the level of a
 few float32 ulps, like the different summation order of torch's BLAS. The tests compare the result
 with autograd + ObGD over 1,000 updates (≤ 1e-5).
-
-The program layout (header, record and parameter row fields) is shared with
-:mod:`sb3_stream.fused.network`, which builds the programs.
 """
 
 from __future__ import annotations
@@ -42,130 +42,98 @@ from typing import Any
 import numba
 import numpy as np
 from numba import carray, types
+from numba.core.dispatcher import Dispatcher
 from numba.extending import intrinsic
 
-# ---------------------------------------------------------------------------------------------------------------
-# Program layout (keep in sync with sb3_stream.fused.network)
-# ---------------------------------------------------------------------------------------------------------------
-#: layer kinds
-LINEAR = 0
-LN_LEAKY = 1
-LEAKY = 2
-CONV2D = 3
-FREE = 4
-
-#: header fields
-H_NLAYERS = 0
-H_NPARAMS = 1
-H_WS = 2  # address of the float32 workspace
-H_WSSIZE = 3
-H_SLOT = 4  # size of one activation slot (slot k starts at k * H_SLOT)
-H_GRAD = 5  # offset of the activation-gradient region (same layout as a slot)
-H_IN = 6  # offset of the network input inside a slot
-H_NIN = 7
-H_OUT = 8  # offset of the network output inside a slot
-H_NOUT = 9
-H_REC = 10  # index of the first layer record in the program
-H_PAR = 11  # index of the first parameter row in the program
-H_ADAPTIVE = 12  # 1: Adaptive ObGD state present (second moments and step counters)
-H_CONST = 13  # absolute workspace offset of the constants 0 and 1
-HEADER = 16
-
-#: layer record fields
-R_KIND = 0
-R_IN = 1  # input offset inside a slot
-R_OUT = 2  # output offset inside a slot
-R_NIN = 3
-R_NOUT = 4
-R_W = 5  # parameter row of the weight (or of the free parameter)
-R_B = 6  # parameter row of the bias, -1 if none
-R_GIN = 7  # 1: propagate the gradient to the input
-R_AUX = 8  # offset inside a slot of: LayerNorm, the normalized values y (n) and 1/σ; Conv2d, the patches
-R_CONST = 9  # absolute workspace offset of the layer constants: slope, eps
-R_C = 10
-R_H = 11
-R_WI = 12
-R_O = 13
-R_KH = 14
-R_KW = 15
-R_SH = 16
-R_SW = 17
-R_HO = 18
-R_WO = 19
-R_SCR = 20  # absolute workspace offset of the Conv2d scratch: kernel gradient, bias gradient, patch gradient
-R_ROWS = 21  # Conv2d: 1 = patches stored as rows R[p, k] (im2row, for C·kh·kw ≥ H_out·W_out), 0 = columns P[k, p]
-RECORD = 24
-
-#: parameter row fields
-P_W = 0
-P_Z = 1
-P_V = 2
-P_STEP = 3
-P_N = 4
-PARAM = 8
-
-#: distribution kinds of the actor
-GAUSSIAN = 0
-SOFTMAX = 1
-
-#: status codes returned by the update kernels
-OK = 0
-BAD_DELTA = 1
-BAD_NORM = 2
-#: the step would make a weight (or an Adaptive ObGD second moment) overflow: nothing was written
-BAD_WEIGHTS = 3
-
-#: what the update checks before writing: new traces and weights stay below this in magnitude (float32's
-#: largest value is 3.4e38; the margin covers rounding), and for Adaptive ObGD ``|δ|·‖z‖₁`` below
-#: ``SAFE_SQRT`` (so that ``(δz)²`` cannot overflow the second moments)
-SAFE_MAX = 1.0e38
-SAFE_SQRT = 1.0e19
-#: the largest weight magnitude a step may reach: beyond it a step counts as a divergence. Stream-x weights are
-#: O(1); with |w| ≤ 1e12 a LayerNorm network's float32 pre-activations stay below 1e18 for inputs with
-#: ‖x‖₁ ≤ 1e6, so their variances (and the outputs) stay finite: the next forward pass cannot overflow
-SAFE_WEIGHT = 1.0e12
-
-#: layout of the float64 hyperparameter array of ac_update: γ, τ, then one block per network (actor at HP_A,
-#: critic at HP_C) of α, κ, γλ and, for Adaptive ObGD, β₂, ε, bias correction (1.0 / 0.0)
-HP_GAMMA = 0
-HP_TAU = 1
-HP_A = 2
-HP_C = 8
-HP_LR = 0
-HP_KAPPA = 1
-HP_DECAY = 2
-HP_BETA2 = 3
-HP_EPS = 4
-HP_BC = 5
-AC_HP = 14
-
-#: layout of the float64 statistics sums of ac_update: the count, then the sums in ACLearner.pop_statistics order
-S_COUNT = 0
-S_ABS_DELTA = 1
-S_ENTROPY = 2
-S_SCALED_A = 3
-S_SCALE_A = 4
-S_SCALED_C = 5
-S_SCALE_C = 6
-AC_STATS = 8
-
-#: layout of the float64 info array written by the update kernels
-I_DELTA = 0
-I_ENTROPY = 1
-I_SCALE_A = 2
-I_SCALE_C = 3
-I_BNORM_A = 4  # norm used in the bound (‖z‖₁, or ‖u‖₁ for Adaptive ObGD)
-I_BNORM_C = 5
-I_ZNORM_A = 6  # ‖z‖₁
-I_ZNORM_C = 7
-I_V = 8
-I_V_NEXT = 9
-I_INDEX = 10  # ac_update: the sampled next action of a softmax policy
-# upper bounds of max |w| of the actor / the critic (value_update: I_WMAX_C), kept by the caller and raised by
-# every update by the largest possible weight change |coef|·bound norm
-I_WMAX_A = 11
-I_WMAX_C = 12
-INFO = 16
+from sb3_stream.common.learner import (
+    S_ABS_DELTA,
+    S_COUNT,
+    S_ENTROPY,
+    S_SCALE_A,
+    S_SCALE_C,
+    S_SCALED_A,
+    S_SCALED_C,
+)
+from sb3_stream.fused.layout import (
+    ADAPTIVE_OBGD,
+    BAD_DELTA,
+    BAD_NORM,
+    BAD_WEIGHTS,
+    CONV2D,
+    GAUSSIAN,
+    H_GRAD,
+    H_HP,
+    H_IN,
+    H_NIN,
+    H_NLAYERS,
+    H_NOUT,
+    H_NPARAMS,
+    H_OPT,
+    H_OUT,
+    H_PAR,
+    H_REC,
+    H_SLOT,
+    H_WS,
+    HP_BC,
+    HP_BETA2,
+    HP_DECAY,
+    HP_EPS,
+    HP_KAPPA,
+    HP_LR,
+    HP_SIZE,
+    I_A,
+    I_ACTION,
+    I_C,
+    I_DELTA,
+    I_ENTROPY,
+    I_V,
+    I_V_NEXT,
+    LAYOUT_STAMP,
+    LEAKY,
+    LINEAR,
+    LN_LEAKY,
+    N_BNORM,
+    N_SCALE,
+    N_WMAX,
+    N_ZNORM,
+    OK,
+    P_D,
+    P_NIN,
+    P_NOUT,
+    P_STEP,
+    P_V,
+    P_W,
+    P_X,
+    P_XSLOT,
+    P_Z,
+    PARAM,
+    R_AUX,
+    R_B,
+    R_C,
+    R_CONST,
+    R_GIN,
+    R_H,
+    R_HO,
+    R_IN,
+    R_KH,
+    R_KIND,
+    R_KW,
+    R_NIN,
+    R_NOUT,
+    R_O,
+    R_OUT,
+    R_ROWS,
+    R_SCR,
+    R_SH,
+    R_SW,
+    R_W,
+    R_WI,
+    R_WO,
+    RECORD,
+    SAFE_MAX,
+    SAFE_SQRT,
+    SAFE_WEIGHT,
+)
 
 _FLAGS = dict(nogil=True, error_model="numpy", boundscheck=False)
 #: fast-math flags of every kernel: fused multiply-add only (one rounding less; NaN / Inf semantics unchanged)
@@ -195,34 +163,26 @@ def _jit(signature: str | None = None, fastmath: set[str] = _FMA, inline: bool =
     return wrap
 
 
-def _f32_ptr_typer(typingctx: Any, addr: Any) -> Any:
-    """Reinterpret an integer address as a ``float32*``."""
-    if not isinstance(addr, types.Integer):
-        return None
-    sig = types.CPointer(types.float32)(addr)
+def _pointer_typer(dtype: Any) -> Callable[[Any, Any], Any]:
+    """The typer of a numba intrinsic that reinterprets an integer address as a pointer to ``dtype``."""
+    pointer = types.CPointer(dtype)
 
-    def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
-        return builder.inttoptr(args[0], context.get_value_type(types.CPointer(types.float32)))
+    def typer(typingctx: Any, addr: Any) -> Any:
+        if not isinstance(addr, types.Integer):
+            return None
 
-    return sig, codegen
+        def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+            return builder.inttoptr(args[0], context.get_value_type(pointer))
 
+        return pointer(addr), codegen
 
-def _f64_ptr_typer(typingctx: Any, addr: Any) -> Any:
-    """Reinterpret an integer address as a ``float64*``."""
-    if not isinstance(addr, types.Integer):
-        return None
-    sig = types.CPointer(types.float64)(addr)
-
-    def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
-        return builder.inttoptr(args[0], context.get_value_type(types.CPointer(types.float64)))
-
-    return sig, codegen
+    typer.__name__ = typer.__qualname__ = f"_{dtype}_ptr"
+    return typer
 
 
 #: ``_f32_ptr(addr)`` / ``_f64_ptr(addr)`` inside kernels: an integer address as a typed pointer
-_f32_ptr: Any = intrinsic(_f32_ptr_typer)
-_f64_ptr: Any = intrinsic(_f64_ptr_typer)
-
+_f32_ptr: Any = intrinsic(_pointer_typer(types.float32))
+_f64_ptr: Any = intrinsic(_pointer_typer(types.float64))
 
 #: length of the float32 partial sums of the trace norms (summed in float64 across chunks)
 _CHUNK = 512
@@ -255,8 +215,9 @@ def _paddr(net: np.ndarray, row: int, field: int) -> int:
 
 
 @_jit(inline=True)
-def _numel(net: np.ndarray, row: int) -> int:
-    return net[net[H_PAR] + row * PARAM + P_N]
+def _hp(net: np.ndarray) -> np.ndarray:
+    """The program's hyperparameter block (layout ``HP_*``)."""
+    return carray(_f64_ptr(net[H_HP]), (HP_SIZE,))
 
 
 @_jit("void(int64, float32, int64)")
@@ -396,35 +357,21 @@ def _bias_correction(net: np.ndarray, row: int, beta2: float, bias_correction: i
     return np.float32(1.0)
 
 
-@_jit(f"{_NORMS}({_NET}, int64, int64, int64, int64, int64, float32, float32, float32, float32, float64, int64)")
-def _param_norms(
-    net: np.ndarray,
-    row: int,
-    d_a: int,
-    x_a: int,
-    n_out: int,
-    n_in: int,
-    decay: np.float32,
-    beta2: np.float32,
-    om: np.float32,
-    eps: np.float32,
-    b2: float,
-    bcorr: int,
+# ---------------------------------------------------------------------------------------------------------------
+# Optimizers: per parameter ``row`` with gradient ``d ⊗ x``, the norms of phase 1 (``(bound norm, trace norm)`` of
+# the new trace) and the writes of phase 2, each reading its hyperparameters from the program's block
+# ---------------------------------------------------------------------------------------------------------------
+@_jit(inline=True)
+def _obgd_norm(
+    net: np.ndarray, row: int, d_a: int, x_a: int, n_out: int, n_in: int, decay: np.float32, delta: float
 ) -> tuple[float, float]:
-    """Phase 1 of parameter ``row`` with gradient ``d ⊗ x``: ``(bound norm, trace norm)`` of its new trace."""
-    z_a = _paddr(net, row, P_Z)
-    if net[H_ADAPTIVE]:
-        bc = _bias_correction(net, row, b2, bcorr)
-        return _r1_norm_adaptive(z_a, _paddr(net, row, P_V), d_a, x_a, n_out, n_in, decay, beta2, om, bc, eps)
-    nz = _r1_norm(z_a, d_a, x_a, n_out, n_in, decay)
+    """ObGD: ``‖z'‖₁`` twice."""
+    nz = _r1_norm(_paddr(net, row, P_Z), d_a, x_a, n_out, n_in, decay)
     return nz, nz
 
 
-@_jit(
-    f"void({_NET}, int64, int64, int64, int64, int64, float32, float32, boolean, float32, float32, float32,"
-    " float64, int64)"
-)
-def _param_apply(
+@_jit(inline=True)
+def _obgd_apply(
     net: np.ndarray,
     row: int,
     d_a: int,
@@ -434,21 +381,87 @@ def _param_apply(
     decay: np.float32,
     coef: np.float32,
     reset: bool,
-    beta2: np.float32,
-    om: np.float32,
-    eps: np.float32,
-    b2: float,
-    bcorr: int,
+    delta: float,
 ) -> None:
-    """Phase 2 of parameter ``row`` with gradient ``d ⊗ x``."""
-    w_a = _paddr(net, row, P_W)
+    """ObGD: ``w += coef·z'``, the trace written."""
+    _r1_apply(_paddr(net, row, P_W), _paddr(net, row, P_Z), d_a, x_a, n_out, n_in, decay, coef, reset)
+
+
+@_jit(inline=True)
+def _adaptive_norm(
+    net: np.ndarray, row: int, d_a: int, x_a: int, n_out: int, n_in: int, decay: np.float32, delta: float
+) -> tuple[float, float]:
+    """Adaptive ObGD: ``(‖u‖₁, ‖z'‖₁)``."""
+    hp = _hp(net)
+    b2 = hp[HP_BETA2]
+    beta2 = np.float32(b2)
+    om = np.float32((1.0 - b2) * delta * delta)
+    eps = np.float32(hp[HP_EPS])
+    bc = _bias_correction(net, row, b2, int(hp[HP_BC]))
     z_a = _paddr(net, row, P_Z)
-    if net[H_ADAPTIVE]:
-        bc = _bias_correction(net, row, b2, bcorr)
-        v_a = _paddr(net, row, P_V)
-        _r1_apply_adaptive(w_a, z_a, v_a, d_a, x_a, n_out, n_in, decay, coef, beta2, om, bc, eps, reset)
+    return _r1_norm_adaptive(z_a, _paddr(net, row, P_V), d_a, x_a, n_out, n_in, decay, beta2, om, bc, eps)
+
+
+@_jit(inline=True)
+def _adaptive_apply(
+    net: np.ndarray,
+    row: int,
+    d_a: int,
+    x_a: int,
+    n_out: int,
+    n_in: int,
+    decay: np.float32,
+    coef: np.float32,
+    reset: bool,
+    delta: float,
+) -> None:
+    """Adaptive ObGD: ``w += coef·u``, trace and second moment written, the step counter advanced."""
+    hp = _hp(net)
+    b2 = hp[HP_BETA2]
+    beta2 = np.float32(b2)
+    om = np.float32((1.0 - b2) * delta * delta)
+    eps = np.float32(hp[HP_EPS])
+    bc = _bias_correction(net, row, b2, int(hp[HP_BC]))
+    w_a, z_a, v_a = _paddr(net, row, P_W), _paddr(net, row, P_Z), _paddr(net, row, P_V)
+    _r1_apply_adaptive(w_a, z_a, v_a, d_a, x_a, n_out, n_in, decay, coef, beta2, om, bc, eps, reset)
+    s = carray(_f64_ptr(_paddr(net, row, P_STEP)), (1,))
+    s[0] += 1.0
+
+
+@_jit(inline=True)
+def _gradient(net: np.ndarray, base: int, row: int) -> tuple[int, int, int, int]:
+    """``(d address, x address, n_out, n_in)`` of the gradient ``d ⊗ x`` of parameter ``row`` (pass at ``base``)."""
+    p = net[H_PAR] + row * PARAM
+    x = net[p + P_X]
+    x_a = net[p + P_Z] if x < 0 else _ws(net, x + base * net[p + P_XSLOT])
+    return _ws(net, net[p + P_D]), x_a, net[p + P_NOUT], net[p + P_NIN]
+
+
+@_jit(f"{_NORMS}({_NET}, int64, int64, float32, float64)")
+def _param_norms(net: np.ndarray, base: int, row: int, decay: np.float32, delta: float) -> tuple[float, float]:
+    """Phase 1 of parameter ``row``: ``(bound norm, trace norm)`` of its new trace."""
+    d_a, x_a, n_out, n_in = _gradient(net, base, row)
+    if net[H_OPT] == ADAPTIVE_OBGD:
+        return _adaptive_norm(net, row, d_a, x_a, n_out, n_in, decay, delta)
+    return _obgd_norm(net, row, d_a, x_a, n_out, n_in, decay, delta)
+
+
+@_jit(f"void({_NET}, int64, int64, float32, float32, boolean, float64)")
+def _param_apply(
+    net: np.ndarray, base: int, row: int, decay: np.float32, coef: np.float32, reset: bool, delta: float
+) -> None:
+    """Phase 2 of parameter ``row``."""
+    d_a, x_a, n_out, n_in = _gradient(net, base, row)
+    if net[H_OPT] == ADAPTIVE_OBGD:
+        _adaptive_apply(net, row, d_a, x_a, n_out, n_in, decay, coef, reset, delta)
     else:
-        _r1_apply(w_a, z_a, d_a, x_a, n_out, n_in, decay, coef, reset)
+        _obgd_apply(net, row, d_a, x_a, n_out, n_in, decay, coef, reset, delta)
+
+
+@_jit(inline=True)
+def _decay(net: np.ndarray, cut: bool) -> np.float32:
+    """The trace decay γλ of this step (0 when the old traces are cut)."""
+    return np.float32(0.0) if cut else np.float32(_hp(net)[HP_DECAY])
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -880,63 +893,42 @@ def _zero_grad(net: np.ndarray) -> None:
     _fill(_ws(net, net[H_GRAD]), np.float32(0.0), net[H_SLOT])
 
 
-@_jit(f"{_NORMS}({_NET}, int64, float32, float64, float64, float64, int64)")
-def _backward(
-    net: np.ndarray, base: int, decay: np.float32, delta: float, b2: float, eps_f: float, bcorr: int
-) -> tuple[float, float]:
+@_jit(f"void({_NET}, int64, int64)")
+def _linear_backward(net: np.ndarray, base: int, r: int) -> None:
+    """``gin += Wᵀ d`` (when the input gradient is needed)."""
+    if net[r + R_GIN]:
+        w_a = _paddr(net, net[r + R_W], P_W)
+        d_a = _ws(net, net[H_GRAD] + net[r + R_OUT])
+        _propagate_linear(w_a, d_a, _ws(net, net[H_GRAD] + net[r + R_IN]), net[r + R_NOUT], net[r + R_NIN])
+
+
+@_jit(f"{_NORMS}({_NET}, int64, float64, boolean)")
+def _backward(net: np.ndarray, base: int, delta: float, cut: bool) -> tuple[float, float]:
     """
-    Phase 1 for a network whose output gradient is already in the gradient region: backward pass through
-    all layers; returns ``(bound norm, trace norm)`` of the new traces (equal for ObGD).
+    Phase 1 for a network whose output gradient is already in the gradient region (pass in the slot at
+    ``base``): backward pass through all layers, each followed by the norms of its parameters' new traces;
+    returns ``(bound norm, trace norm)`` of all of them (equal for ObGD). ``cut``: the old traces are dropped.
     """
-    beta2 = np.float32(b2)
-    om = np.float32((1.0 - b2) * delta * delta)
-    eps = np.float32(eps_f)
-    grad = net[H_GRAD]
-    one_a = _ws(net, net[H_CONST] + 1)
-    zero_a = _ws(net, net[H_CONST])
+    decay = _decay(net, cut)
     bound = 0.0
     znorm = 0.0
     for layer in range(net[H_NLAYERS] - 1, -1, -1):
         r = net[H_REC] + layer * RECORD
         kind = net[r + R_KIND]
         if kind == LINEAR:
-            n_in = net[r + R_NIN]
-            n_out = net[r + R_NOUT]
-            x_a = _ws(net, base + net[r + R_IN])
-            d_a = _ws(net, grad + net[r + R_OUT])
-            row = net[r + R_W]
-            if net[r + R_GIN]:
-                _propagate_linear(_paddr(net, row, P_W), d_a, _ws(net, grad + net[r + R_IN]), n_out, n_in)
-            bu, bz = _param_norms(net, row, d_a, x_a, n_out, n_in, decay, beta2, om, eps, b2, bcorr)
-            bound += bu
-            znorm += bz
-            if net[r + R_B] >= 0:
-                bu, bz = _param_norms(net, net[r + R_B], one_a, d_a, 1, n_out, decay, beta2, om, eps, b2, bcorr)
-                bound += bu
-                znorm += bz
-        elif kind == LN_LEAKY:
-            if net[r + R_GIN]:
-                _layer_norm_leaky_backward(net, base, r)
-        elif kind == LEAKY:
-            if net[r + R_GIN]:
-                _leaky_backward(net, base, r)
+            _linear_backward(net, base, r)
         elif kind == CONV2D:
             _conv_gradients(net, base, r)
-            row = net[r + R_W]
-            n_w = _numel(net, row)
-            gw_a = _ws(net, net[r + R_SCR])
-            bu, bz = _param_norms(net, row, one_a, gw_a, 1, n_w, decay, beta2, om, eps, b2, bcorr)
+        elif kind == LN_LEAKY and net[r + R_GIN]:
+            _layer_norm_leaky_backward(net, base, r)
+        elif kind == LEAKY and net[r + R_GIN]:
+            _leaky_backward(net, base, r)
+        if net[r + R_W] >= 0:
+            bu, bz = _param_norms(net, base, net[r + R_W], decay, delta)
             bound += bu
             znorm += bz
-            if net[r + R_B] >= 0:
-                gb_a = _ws(net, net[r + R_SCR] + n_w)
-                bu, bz = _param_norms(net, net[r + R_B], one_a, gb_a, 1, net[r + R_O], decay, beta2, om, eps, b2, bcorr)
-                bound += bu
-                znorm += bz
-        elif kind == FREE:
-            row = net[r + R_W]
-            z_a = _paddr(net, row, P_Z)
-            bu, bz = _param_norms(net, row, zero_a, z_a, 1, _numel(net, row), decay, beta2, om, eps, b2, bcorr)
+        if net[r + R_B] >= 0:
+            bu, bz = _param_norms(net, base, net[r + R_B], decay, delta)
             bound += bu
             znorm += bz
     return bound, znorm
@@ -945,54 +937,12 @@ def _backward(
 # ---------------------------------------------------------------------------------------------------------------
 # Phase 2: write the new traces and update the weights
 # ---------------------------------------------------------------------------------------------------------------
-@_jit(f"void({_NET}, int64, float32, float32, boolean, float64, float64, float64, int64)")
-def _apply(
-    net: np.ndarray,
-    base: int,
-    decay: np.float32,
-    coef: np.float32,
-    reset: bool,
-    delta: float,
-    b2: float,
-    eps_f: float,
-    bcorr: int,
-) -> None:
-    """Phase 2 for a whole network, after :func:`_backward`; advances the Adaptive ObGD step counters."""
-    beta2 = np.float32(b2)
-    om = np.float32((1.0 - b2) * delta * delta)
-    eps = np.float32(eps_f)
-    grad = net[H_GRAD]
-    one_a = _ws(net, net[H_CONST] + 1)
-    zero_a = _ws(net, net[H_CONST])
-    for layer in range(net[H_NLAYERS]):
-        r = net[H_REC] + layer * RECORD
-        kind = net[r + R_KIND]
-        if kind == LINEAR:
-            n_in = net[r + R_NIN]
-            n_out = net[r + R_NOUT]
-            x_a = _ws(net, base + net[r + R_IN])
-            d_a = _ws(net, grad + net[r + R_OUT])
-            _param_apply(net, net[r + R_W], d_a, x_a, n_out, n_in, decay, coef, reset, beta2, om, eps, b2, bcorr)
-            if net[r + R_B] >= 0:
-                _param_apply(net, net[r + R_B], one_a, d_a, 1, n_out, decay, coef, reset, beta2, om, eps, b2, bcorr)
-        elif kind == CONV2D:
-            row = net[r + R_W]
-            n_w = _numel(net, row)
-            gw_a = _ws(net, net[r + R_SCR])
-            _param_apply(net, row, one_a, gw_a, 1, n_w, decay, coef, reset, beta2, om, eps, b2, bcorr)
-            if net[r + R_B] >= 0:
-                gb_a = _ws(net, net[r + R_SCR] + n_w)
-                n_b = net[r + R_O]
-                _param_apply(net, net[r + R_B], one_a, gb_a, 1, n_b, decay, coef, reset, beta2, om, eps, b2, bcorr)
-        elif kind == FREE:
-            row = net[r + R_W]
-            z_a = _paddr(net, row, P_Z)
-            n = _numel(net, row)
-            _param_apply(net, row, zero_a, z_a, 1, n, decay, coef, reset, beta2, om, eps, b2, bcorr)
-    if net[H_ADAPTIVE]:
-        for row in range(net[H_NPARAMS]):
-            s = carray(_f64_ptr(_paddr(net, row, P_STEP)), (1,))
-            s[0] += 1.0
+@_jit(f"void({_NET}, int64, float32, boolean, boolean, float64)")
+def _apply(net: np.ndarray, base: int, coef: np.float32, reset: bool, cut: bool, delta: float) -> None:
+    """Phase 2 for a whole network, after :func:`_backward` with the same ``base`` and ``cut``."""
+    decay = _decay(net, cut)
+    for row in range(net[H_NPARAMS]):
+        _param_apply(net, base, row, decay, coef, reset, delta)
 
 
 @_jit(f"boolean({_NET}, float64[::1], int64, float64, float64, float64, float64)")
@@ -1007,7 +957,7 @@ def _safe_step(
     """
     if not (znorm < SAFE_MAX and abs(coef) < SAFE_MAX and info[wmax] + abs(coef) * bound < SAFE_WEIGHT):
         return False  # (coef itself is applied as a float32: inf·0 would write NaN)
-    return not net[H_ADAPTIVE] or abs(delta) * znorm < SAFE_SQRT
+    return net[H_OPT] != ADAPTIVE_OBGD or abs(delta) * znorm < SAFE_SQRT
 
 
 @_jit("float64(float64, float64, float64, float64)")
@@ -1017,6 +967,58 @@ def _scale(lr: float, kappa: float, delta: float, norm: float) -> float:
     if not math.isfinite(bound):
         return math.nan
     return 1.0 / bound if bound > 1.0 else 1.0
+
+
+@_jit(f"Tuple((int64, float64))({_NET}, float64[::1], int64, float64, float64, float64)")
+def _bounded_step(
+    net: np.ndarray, info: np.ndarray, at: int, delta: float, bound: float, znorm: float
+) -> tuple[int, float]:
+    """
+    The ObGD bound of a network after phase 1: its scale and norms written to the info block at ``at``;
+    returns a status code and the step coefficient ``α · α_eff/α · δ``.
+    """
+    hp = _hp(net)
+    lr = hp[HP_LR]
+    scale = _scale(lr, hp[HP_KAPPA], delta, bound)
+    info[at + N_SCALE] = scale
+    info[at + N_BNORM] = bound
+    info[at + N_ZNORM] = znorm
+    if not (math.isfinite(scale) and math.isfinite(znorm)):
+        return BAD_NORM, 0.0
+    coef = lr * scale * delta
+    if not _safe_step(net, info, at + N_WMAX, delta, coef, bound, znorm):
+        return BAD_WEIGHTS, coef
+    return OK, coef
+
+
+@_jit(f"void({_NET}, float64[::1], int64, int64, float64, float64, boolean, boolean)")
+def _step(
+    net: np.ndarray, info: np.ndarray, at: int, base: int, delta: float, coef: float, reset: bool, cut: bool
+) -> None:
+    """Phase 2 with the coefficient of :func:`_bounded_step`; raises the bound of max|w| in the info block."""
+    _apply(net, base, np.float32(coef), reset, cut, delta)
+    info[at + N_WMAX] += abs(coef) * info[at + N_BNORM]
+
+
+@_jit(f"void({_NET}, int64)")
+def _seed_output(net: np.ndarray, index: int) -> None:
+    """The gradient region zeroed, then 1 for the output ``index``."""
+    _zero_grad(net)
+    _f32(_ws(net, net[H_GRAD] + net[H_OUT] + index), 1)[0] = 1.0
+
+
+@_jit(inline=True)
+def _add_scale(stats: np.ndarray, scaled: int, total: int, scale: float) -> None:
+    stats[scaled] += 1.0 if scale < 1.0 else 0.0
+    stats[total] += scale
+
+
+@_jit("void(float64[::1], float64, float64)")
+def _add_update(stats: np.ndarray, delta: float, scale: float) -> None:
+    """A successful update in the statistics sums (layout ``S_*``): its |δ| and the critic's (value net's) scale."""
+    stats[S_COUNT] += 1.0
+    stats[S_ABS_DELTA] += abs(delta)
+    _add_scale(stats, S_SCALED_C, S_SCALE_C, scale)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -1043,25 +1045,25 @@ def ac_sample(
 ) -> int:
     """
     An action from the standard draws and the actor outputs already in slot 0. Gaussian: ``A = μ + σ·ε``
-    with the draws rounded to float32, written to ``action``, and, when ``env_action`` (shape ``(1, n)``) is
-    not empty, ``A`` clipped to ``[low, high]`` written to it (NaN stays NaN). Softmax: the returned index
-    (smallest ``a`` with ``noise[0] < Σ_{b≤a} p_b``, clipped to ``n − 1``).
+    with the draws rounded to float32, written to ``action``, and ``A`` clipped to ``[low, high]`` written to
+    ``env_action`` (shape ``(1, n)``; NaN stays NaN); returns 0, or -1 when ``A`` is not finite. Softmax: the
+    returned index (smallest ``a`` with ``noise[0] < Σ_{b≤a} p_b``, clipped to ``n − 1``).
     """
     n = anet[H_NOUT]
     out = _f32(_ws(anet, anet[H_OUT]), n)
     if dist == GAUSSIAN:
         k = n // 2
-        clip = env_action.shape[1] > 0
+        finite = True
         for i in range(k):
             a = np.float32(out[i] + _softplus(out[k + i]) * float(np.float32(noise[i])))
             action[i] = a
-            if clip:
-                if a < low[i]:
-                    a = low[i]
-                elif a > high[i]:
-                    a = high[i]
-                env_action[0, i] = a
-        return 0
+            finite = finite and np.isfinite(a)
+            if a < low[i]:
+                a = low[i]
+            elif a > high[i]:
+                a = high[i]
+            env_action[0, i] = a
+        return 0 if finite else -1
     m = -math.inf
     for i in range(n):
         m = max(m, float(out[i]))
@@ -1139,8 +1141,8 @@ def _actor_seed(anet: np.ndarray, dist: int, action_f: np.ndarray, action_i: int
 
 
 @_jit(
-    "int64(int64[::1], int64[::1], float32[::1], float32[::1], float32[::1], float64[::1], float32[::1], float32[::1],"
-    " float32[::1], float32[:, ::1], float32[::1], int64, int64, float64, int64, int64, int64, float64[::1],"
+    "int64(int64[::1], int64[::1], float32[::1], float32[::1], float32[::1], float32[::1], int64, int64, float64,"
+    " float64, float64, int64, int64, int64, float64[::1], float32[::1], float32[::1], float32[::1], float32[:, ::1],"
     " float64[::1], float64[::1])"
 )
 def ac_update(
@@ -1149,46 +1151,32 @@ def ac_update(
     x: np.ndarray,
     x_next: np.ndarray,
     x_act: np.ndarray,
+    action_f: np.ndarray,
+    action_i: int,
+    dist: int,
+    gamma: float,
+    tau: float,
+    reward: float,
+    terminated: int,
+    reset: int,
+    actor_ready: int,
     noise: np.ndarray,
     low: np.ndarray,
     high: np.ndarray,
     next_action: np.ndarray,
     next_env_action: np.ndarray,
-    action_f: np.ndarray,
-    action_i: int,
-    dist: int,
-    reward: float,
-    terminated: int,
-    reset: int,
-    actor_ready: int,
-    hp: np.ndarray,
     info: np.ndarray,
     stats: np.ndarray,
 ) -> int:
     """
     One Stream AC(λ) step for the actor program ``anet`` and the critic program ``cnet`` (see
-    :class:`sb3_stream.fused.learners.FusedACLearner`) with the hyperparameters ``hp`` (layout ``HP_*``);
+    :class:`sb3_stream.fused.learners.FusedACLearner`) with discount ``gamma`` and entropy coefficient ``tau``;
     fills ``info``, adds a successful update to the sums ``stats`` (layout ``S_*``) and returns a status code.
     ``actor_ready`` = 1 reuses the actor forward pass of ``x`` left in slot 0 by :func:`ac_act` (or by the
-    previous update). After a successful update, when ``x_act`` (the next observation to act on) is not
-    empty, its actor forward pass with the new weights is left in slot 0 and, when ``noise`` is not empty,
-    the next action is sampled from it as by :func:`ac_sample` into ``next_action`` / ``next_env_action``
-    (softmax: the index in ``info[I_INDEX]``).
+    previous update). After a successful update, the actor forward pass of ``x_act`` (the next observation to act
+    on) with the new weights is left in slot 0 and the next action is sampled from it and the draws ``noise`` as
+    by :func:`ac_sample` into ``next_action`` / ``next_env_action`` (its return value in ``info[I_ACTION]``).
     """
-    gamma = hp[HP_GAMMA]
-    tau = hp[HP_TAU]
-    lr_a = hp[HP_A + HP_LR]
-    kappa_a = hp[HP_A + HP_KAPPA]
-    decay_a = hp[HP_A + HP_DECAY]
-    beta2_a = hp[HP_A + HP_BETA2]
-    eps_a = hp[HP_A + HP_EPS]
-    bc_a = int(hp[HP_A + HP_BC])
-    lr_c = hp[HP_C + HP_LR]
-    kappa_c = hp[HP_C + HP_KAPPA]
-    decay_c = hp[HP_C + HP_DECAY]
-    beta2_c = hp[HP_C + HP_BETA2]
-    eps_c = hp[HP_C + HP_EPS]
-    bc_c = int(hp[HP_C + HP_BC])
     cbase = _forward(cnet, 0, x)
     v = float(_f32(_ws(cnet, cbase + cnet[H_OUT]), 1)[0])
     v_next = 0.0
@@ -1199,60 +1187,32 @@ def ac_update(
     info[I_DELTA] = delta
     info[I_V] = v
     info[I_V_NEXT] = v_next
-    info[I_SCALE_A] = 1.0
-    info[I_SCALE_C] = 1.0
     if not actor_ready:
         _forward(anet, 0, x)
     sign = 1.0 if delta > 0 else (-1.0 if delta < 0 else 0.0)
-    info[I_ENTROPY] = _actor_seed(anet, dist, action_f, action_i, tau * sign)
+    entropy = _actor_seed(anet, dist, action_f, action_i, tau * sign)
+    info[I_ENTROPY] = entropy
     if not math.isfinite(delta):
-        info[I_ZNORM_A] = math.nan
-        info[I_ZNORM_C] = math.nan
         return BAD_DELTA
-    dec_a = np.float32(decay_a)
-    dec_c = np.float32(decay_c)
-    bound_a, znorm_a = _backward(anet, 0, dec_a, delta, beta2_a, eps_a, bc_a)
-    _zero_grad(cnet)
-    _f32(_ws(cnet, cnet[H_GRAD] + cnet[H_OUT]), 1)[0] = 1.0
-    bound_c, znorm_c = _backward(cnet, cbase, dec_c, delta, beta2_c, eps_c, bc_c)
-    scale_a = _scale(lr_a, kappa_a, delta, bound_a)
-    scale_c = _scale(lr_c, kappa_c, delta, bound_c)
-    info[I_SCALE_A] = scale_a
-    info[I_SCALE_C] = scale_c
-    info[I_BNORM_A] = bound_a
-    info[I_BNORM_C] = bound_c
-    info[I_ZNORM_A] = znorm_a
-    info[I_ZNORM_C] = znorm_c
-    if not (math.isfinite(scale_a) and math.isfinite(scale_c) and math.isfinite(znorm_a) and math.isfinite(znorm_c)):
-        return BAD_NORM
-    coef_a = lr_a * scale_a * delta
-    coef_c = lr_c * scale_c * delta
-    if not (_safe_step(anet, info, I_WMAX_A, delta, coef_a, bound_a, znorm_a) and
-            _safe_step(cnet, info, I_WMAX_C, delta, coef_c, bound_c, znorm_c)):  # fmt: skip
-        return BAD_WEIGHTS
+    bound_a, znorm_a = _backward(anet, 0, delta, False)
+    _seed_output(cnet, 0)
+    bound_c, znorm_c = _backward(cnet, cbase, delta, False)
+    status_a, coef_a = _bounded_step(anet, info, I_A, delta, bound_a, znorm_a)
+    status_c, coef_c = _bounded_step(cnet, info, I_C, delta, bound_c, znorm_c)
+    if status_a != OK or status_c != OK:  # a bound that is not finite counts before an unsafe step
+        return BAD_NORM if BAD_NORM in (status_a, status_c) else BAD_WEIGHTS
     rs = reset != 0
-    _apply(anet, 0, dec_a, np.float32(coef_a), rs, delta, beta2_a, eps_a, bc_a)
-    _apply(cnet, cbase, dec_c, np.float32(coef_c), rs, delta, beta2_c, eps_c, bc_c)
-    info[I_WMAX_A] += abs(coef_a) * bound_a
-    info[I_WMAX_C] += abs(coef_c) * bound_c
-    stats[S_COUNT] += 1.0
-    stats[S_ABS_DELTA] += abs(delta)
-    stats[S_ENTROPY] += info[I_ENTROPY]
-    stats[S_SCALED_A] += 1.0 if scale_a < 1.0 else 0.0
-    stats[S_SCALE_A] += scale_a
-    stats[S_SCALED_C] += 1.0 if scale_c < 1.0 else 0.0
-    stats[S_SCALE_C] += scale_c
-    if x_act.shape[0] > 0:
-        _forward(anet, 0, x_act)
-        if noise.shape[0] > 0:
-            info[I_INDEX] = ac_sample(anet, noise, dist, next_action, low, high, next_env_action)
+    _step(anet, info, I_A, 0, delta, coef_a, rs, False)
+    _step(cnet, info, I_C, cbase, delta, coef_c, rs, False)
+    _add_update(stats, delta, info[I_C + N_SCALE])
+    stats[S_ENTROPY] += entropy
+    _add_scale(stats, S_SCALED_A, S_SCALE_A, info[I_A + N_SCALE])
+    _forward(anet, 0, x_act)
+    info[I_ACTION] = ac_sample(anet, noise, dist, next_action, low, high, next_env_action)
     return OK
 
 
-@_jit(
-    "int64(int64[::1], float32[::1], int64, int64, float64, int64, int64, float64, float64, float64, float64,"
-    " float64, int64, float64[::1])"
-)
+@_jit(f"int64({_NET}, float32[::1], int64, int64, float64, int64, int64, float64[::1], float64[::1])")
 def value_update(
     net: np.ndarray,
     x: np.ndarray,
@@ -1261,42 +1221,49 @@ def value_update(
     target: float,
     cut_trace: int,
     reset: int,
-    lr: float,
-    kappa: float,
-    decay: float,
-    beta2: float,
-    eps: float,
-    bias_correction: int,
     info: np.ndarray,
+    stats: np.ndarray,
 ) -> int:
     """
     One value-network step: ``δ = target − q̂(S, index)``; ``z ← γλz + ∇q̂(S, index)`` (the old trace
     dropped when ``cut_trace``); ObGD / Adaptive ObGD; reset. ``slot`` ≥ 0 reuses the forward pass of
     ``x`` cached in that slot by :func:`net_forward`; ``slot`` = -1 runs it (into slot 0).
-    Fills ``info`` (``I_DELTA``, ``I_SCALE_C``, ``I_BNORM_C``, ``I_ZNORM_C``, ``I_V``) and returns a status code.
+    Fills ``info`` (``I_DELTA``, ``I_V`` and the block ``I_C``), adds a successful update to the sums ``stats``
+    (layout ``S_*``) and returns a status code.
     """
     base = _forward(net, 0, x) if slot < 0 else slot * net[H_SLOT]
     q = float(_f32(_ws(net, base + net[H_OUT] + index), 1)[0])
     delta = target - q
     info[I_DELTA] = delta
     info[I_V] = q
-    info[I_SCALE_C] = 1.0
     if not math.isfinite(delta):
-        info[I_ZNORM_C] = math.nan
         return BAD_DELTA
-    dec = np.float32(0.0) if cut_trace else np.float32(decay)
-    _zero_grad(net)
-    _f32(_ws(net, net[H_GRAD] + net[H_OUT] + index), 1)[0] = 1.0
-    bound, znorm = _backward(net, base, dec, delta, beta2, eps, bias_correction)
-    scale = _scale(lr, kappa, delta, bound)
-    info[I_SCALE_C] = scale
-    info[I_BNORM_C] = bound
-    info[I_ZNORM_C] = znorm
-    if not (math.isfinite(scale) and math.isfinite(znorm)):
-        return BAD_NORM
-    coef = lr * scale * delta
-    if not _safe_step(net, info, I_WMAX_C, delta, coef, bound, znorm):
-        return BAD_WEIGHTS
-    _apply(net, base, dec, np.float32(coef), reset != 0, delta, beta2, eps, bias_correction)
-    info[I_WMAX_C] += abs(coef) * bound
+    cut = cut_trace != 0
+    _seed_output(net, index)
+    bound, znorm = _backward(net, base, delta, cut)
+    status, coef = _bounded_step(net, info, I_C, delta, bound, znorm)
+    if status != OK:
+        return status
+    _step(net, info, I_C, base, delta, coef, reset != 0, cut)
+    _add_update(stats, delta, info[I_C + N_SCALE])
     return OK
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# numba's cache is keyed on this file: kernels compiled with another layout.py are compiled again
+# ---------------------------------------------------------------------------------------------------------------
+@_jit("int64()")
+def compiled_layout_stamp() -> int:
+    """The :data:`~sb3_stream.fused.layout.LAYOUT_STAMP` these kernels were compiled with."""
+    return LAYOUT_STAMP
+
+
+def _recompile_if_stale() -> None:
+    if compiled_layout_stamp() == LAYOUT_STAMP:
+        return
+    for kernel in list(globals().values()):  # definition order: callees first
+        if isinstance(kernel, Dispatcher) and kernel.signatures:
+            kernel.recompile()
+
+
+_recompile_if_stale()

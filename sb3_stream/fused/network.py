@@ -1,5 +1,6 @@
 """
-Parsing of the paper's networks into the programs run by :mod:`sb3_stream.fused.kernels`.
+Parsing of the paper's networks into the programs run by :mod:`sb3_stream.fused.kernels` (layout in
+:mod:`sb3_stream.fused.layout`).
 
 This module needs only torch and numpy (no numba), so it can report whether a network is supported
 without compiling anything.
@@ -16,33 +17,93 @@ must evaluate the network when applied one after the other. Accepted leaves:
 
 Anything else raises :class:`UnsupportedNetwork` with the reason. The parse is checked afterwards by the
 learners, which compare the fused forward pass with the torch modules on random inputs.
+
+Each layer kind is one :class:`Layer` subclass declaring what the program needs of it (the modules it parses,
+its workspace, constants, record fields and the gradients ``d ⊗ x`` of its parameters); the kernels add its
+forward and backward passes.
 """
 
 from __future__ import annotations
 
 import math
+import operator
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
 import torch
 from torch import nn
 
 from sb3_stream.common.layers import LayerNormLeakyReLU
-
-# Program layout: the same constants as sb3_stream.fused.kernels (duplicated so this module works without numba;
-# tests check that both agree).
-LINEAR, LN_LEAKY, LEAKY, CONV2D, FREE = 0, 1, 2, 3, 4
-(H_NLAYERS, H_NPARAMS, H_WS, H_WSSIZE, H_SLOT, H_GRAD, H_IN, H_NIN,
- H_OUT, H_NOUT, H_REC, H_PAR, H_ADAPTIVE, H_CONST) = range(14)  # fmt: skip
-HEADER = 16
-(R_KIND, R_IN, R_OUT, R_NIN, R_NOUT, R_W, R_B, R_GIN, R_AUX, R_CONST,
- R_C, R_H, R_WI, R_O, R_KH, R_KW, R_SH, R_SW, R_HO, R_WO, R_SCR, R_ROWS) = range(22)  # fmt: skip
-RECORD = 24
-P_W, P_Z, P_V, P_STEP, P_N = range(5)
-PARAM = 8
-
-#: number of activation slots of a workspace (forward passes kept for a later backward pass)
-N_SLOTS = 2
+from sb3_stream.common.optim import TRACE_KEY, AdaptiveObGD, ObGD
+from sb3_stream.fused.layout import (
+    ADAPTIVE_OBGD,
+    CONV2D,
+    FREE,
+    H_CONST,
+    H_GRAD,
+    H_HP,
+    H_IN,
+    H_NIN,
+    H_NLAYERS,
+    H_NOUT,
+    H_NPARAMS,
+    H_OPT,
+    H_OUT,
+    H_PAR,
+    H_REC,
+    H_SLOT,
+    H_WS,
+    H_WSSIZE,
+    HEADER,
+    HP_BC,
+    HP_BETA2,
+    HP_DECAY,
+    HP_EPS,
+    HP_KAPPA,
+    HP_LR,
+    HP_SIZE,
+    LEAKY,
+    LINEAR,
+    LN_LEAKY,
+    N_SLOTS,
+    OBGD,
+    P_D,
+    P_N,
+    P_NIN,
+    P_NOUT,
+    P_STEP,
+    P_V,
+    P_W,
+    P_X,
+    P_XSLOT,
+    P_Z,
+    PARAM,
+    R_AUX,
+    R_B,
+    R_C,
+    R_CONST,
+    R_GIN,
+    R_H,
+    R_HO,
+    R_IN,
+    R_KH,
+    R_KIND,
+    R_KW,
+    R_NIN,
+    R_NOUT,
+    R_O,
+    R_OUT,
+    R_ROWS,
+    R_SCR,
+    R_SH,
+    R_SW,
+    R_W,
+    R_WI,
+    R_WO,
+    RECORD,
+)
 
 
 class UnsupportedNetwork(ValueError):
@@ -66,19 +127,46 @@ def leaf_modules(module: nn.Module) -> list[nn.Module]:
     return leaves
 
 
+# ---------------------------------------------------------------------------------------------------------------
+# Layer kinds
+# ---------------------------------------------------------------------------------------------------------------
+#: workspace regions a gradient factor can live in: an activation of the slot of the pass, an activation gradient,
+#: the layer's scratch, the constants 1 and 0, or (for ``x``) the parameter's own trace
+SLOT, GRAD, SCRATCH, ONE, ZERO, TRACE = range(6)
+
+
+class Factor(NamedTuple):
+    """A factor of a gradient ``d ⊗ x``: a workspace region and an offset inside it."""
+
+    region: int
+    offset: int = 0
+
+
+class Gradient(NamedTuple):
+    """The gradient ``d ⊗ x`` of one parameter, ``d`` of ``n_out`` numbers (``x`` has ``numel / n_out``)."""
+
+    d: Factor
+    x: Factor
+    n_out: int
+
+
 @dataclass
 class Layer:
-    """One parsed layer: a kind of :mod:`sb3_stream.fused.kernels` and the data to encode it."""
+    """
+    One parsed layer of kind :attr:`kind`. A subclass declares what the program needs of its kind: the modules it
+    parses (:meth:`parse`), the floats it keeps per slot for the backward pass (:meth:`aux_size`), its scratch
+    (:meth:`scratch_size`), its constants and extra record fields, and the gradients of its parameters.
+    """
 
-    kind: int
+    #: layer kind of :mod:`sb3_stream.fused.layout`
+    kind: ClassVar[int]
+    #: the modules parsed into this kind
+    modules: ClassVar[tuple[type[nn.Module], ...]] = ()
+
     in_shape: tuple[int, ...]
     out_shape: tuple[int, ...]
     weight: torch.Tensor | None = None
     bias: torch.Tensor | None = None
-    slope: float = 0.0
-    eps: float = 0.0
-    stride: tuple[int, int] = (1, 1)
-    kernel: tuple[int, int] = (1, 1)
 
     @property
     def n_in(self) -> int:
@@ -88,11 +176,183 @@ class Layer:
     def n_out(self) -> int:
         return math.prod(self.out_shape)
 
+    @classmethod
+    def parse(cls, module: Any, shape: tuple[int, ...]) -> Layer:
+        """The layer of ``module`` applied to one sample of shape ``shape``; raises :class:`UnsupportedNetwork`."""
+        raise NotImplementedError
+
+    def parameters(self) -> list[torch.Tensor]:
+        """The parameter tensors, in program order."""
+        return [t for t in (self.weight, self.bias) if t is not None]
+
+    def aux_size(self) -> int:
+        """Floats kept in the slot after the output for the backward pass (at ``R_AUX``)."""
+        return 0
+
+    def scratch_size(self, grad_in: bool) -> int:
+        """Floats of scratch shared by the slots (at ``R_SCR``); ``grad_in``: the input gradient is needed."""
+        return 0
+
+    def constants(self) -> list[float]:
+        """The layer constants (at ``R_CONST``)."""
+        return []
+
+    def fields(self) -> dict[int, int]:
+        """Record fields of this kind."""
+        return {}
+
+    def gradients(self, src: int, dst: int) -> list[Gradient]:
+        """The gradients of :meth:`parameters` for the input at ``src`` and the output at ``dst`` (slot offsets)."""
+        return []
+
+
+@dataclass
+class LinearLayer(Layer):
+    """``y = W x + b``: gradients ``d ⊗ x`` (weight) and ``[1] ⊗ d`` (bias) for the output gradient ``d``."""
+
+    kind: ClassVar[int] = LINEAR
+    modules: ClassVar[tuple[type[nn.Module], ...]] = (nn.Linear,)
+
+    @classmethod
+    def parse(cls, module: Any, shape: tuple[int, ...]) -> Layer:
+        if len(shape) != 1 or shape[0] != module.in_features:
+            raise UnsupportedNetwork(
+                f"nn.Linear({module.in_features}, {module.out_features}) applied to features of shape {shape}"
+            )
+        return cls(shape, (module.out_features,), module.weight, module.bias)
+
+    def gradients(self, src: int, dst: int) -> list[Gradient]:
+        grads = [Gradient(Factor(GRAD, dst), Factor(SLOT, src), self.n_out)]
+        if self.bias is not None:
+            grads.append(Gradient(Factor(ONE), Factor(GRAD, dst), 1))
+        return grads
+
 
 def _pair(value: int | tuple[int, ...] | str) -> tuple[int, int]:
     if isinstance(value, int):
         return value, value
     return int(value[0]), int(value[1])
+
+
+@dataclass
+class Conv2dLayer(Layer):
+    """
+    A convolution on ``(C, H, W)`` maps; its patches stay in the slot (aux) and the kernel and bias gradients are
+    computed into its scratch, then followed by the gradient of the patches when the input gradient is needed.
+    """
+
+    kind: ClassVar[int] = CONV2D
+    modules: ClassVar[tuple[type[nn.Module], ...]] = (nn.Conv2d,)
+
+    stride: tuple[int, int] = (1, 1)
+    kernel: tuple[int, int] = (1, 1)
+
+    @classmethod
+    def parse(cls, module: Any, shape: tuple[int, ...]) -> Layer:
+        if len(shape) != 3 or shape[0] != module.in_channels:
+            raise UnsupportedNetwork(f"{module} applied to features of shape {shape}")
+        if module.groups != 1 or _pair(module.dilation) != (1, 1):
+            raise UnsupportedNetwork(f"{module}: only groups=1 and dilation=1 are supported")
+        if isinstance(module.padding, str) and module.padding != "valid":
+            raise UnsupportedNetwork(f"{module}: padding={module.padding!r} is not supported")
+        if not isinstance(module.padding, str) and _pair(module.padding) != (0, 0):
+            raise UnsupportedNetwork(f"{module}: padding is not supported")
+        kh, kw = _pair(module.kernel_size)
+        sh, sw = _pair(module.stride)
+        h_out, w_out = (shape[1] - kh) // sh + 1, (shape[2] - kw) // sw + 1
+        if h_out < 1 or w_out < 1:
+            raise UnsupportedNetwork(f"{module}: input of shape {shape} is smaller than the kernel")
+        out = (module.out_channels, h_out, w_out)
+        return cls(shape, out, module.weight, module.bias, stride=(sh, sw), kernel=(kh, kw))
+
+    @property
+    def n_columns(self) -> int:
+        """Size of the im2col columns: ``(C·kh·kw) × (H_out·W_out)``."""
+        return self.in_shape[0] * self.kernel[0] * self.kernel[1] * self.out_shape[1] * self.out_shape[2]
+
+    @property
+    def n_weight(self) -> int:
+        return self.out_shape[0] * self.in_shape[0] * self.kernel[0] * self.kernel[1]
+
+    def aux_size(self) -> int:
+        return self.n_columns
+
+    def scratch_size(self, grad_in: bool) -> int:
+        # kernel gradient, bias gradient, gradient of the im2col columns
+        return self.n_weight + self.out_shape[0] + (self.n_columns if grad_in else 0)
+
+    def fields(self) -> dict[int, int]:
+        (c, h, w), (o, ho, wo) = self.in_shape, self.out_shape
+        # patches as rows when they are longer than the number of output positions (long inner loops)
+        rows = int(c * self.kernel[0] * self.kernel[1] >= ho * wo)
+        return {
+            R_C: c, R_H: h, R_WI: w, R_O: o, R_HO: ho, R_WO: wo,
+            R_KH: self.kernel[0], R_KW: self.kernel[1], R_SH: self.stride[0], R_SW: self.stride[1], R_ROWS: rows,
+        }  # fmt: skip
+
+    def gradients(self, src: int, dst: int) -> list[Gradient]:
+        grads = [Gradient(Factor(ONE), Factor(SCRATCH), 1)]
+        if self.bias is not None:
+            grads.append(Gradient(Factor(ONE), Factor(SCRATCH, self.n_weight), 1))
+        return grads
+
+
+@dataclass
+class LeakyLayer(Layer):
+    """LeakyReLU (ReLU: slope 0); its constants are the slope and an unused ε."""
+
+    kind: ClassVar[int] = LEAKY
+    modules: ClassVar[tuple[type[nn.Module], ...]] = (nn.LeakyReLU, nn.ReLU)
+
+    slope: float = 0.0
+    eps: float = 0.0
+
+    @classmethod
+    def parse(cls, module: Any, shape: tuple[int, ...]) -> Layer:
+        return cls(shape, shape, slope=float(module.negative_slope) if isinstance(module, nn.LeakyReLU) else 0.0)
+
+    def constants(self) -> list[float]:
+        return [self.slope, self.eps]
+
+
+@dataclass
+class LayerNormLeakyLayer(LeakyLayer):
+    """``leaky_relu(layer_norm(x))`` over all feature dims; keeps the normalized values and 1/σ in the slot."""
+
+    kind: ClassVar[int] = LN_LEAKY
+    modules: ClassVar[tuple[type[nn.Module], ...]] = (LayerNormLeakyReLU,)
+
+    @classmethod
+    def parse(cls, module: Any, shape: tuple[int, ...]) -> Layer:
+        if module.n_feature_dims != len(shape):
+            raise UnsupportedNetwork(
+                f"LayerNormLeakyReLU(n_feature_dims={module.n_feature_dims}) on features of shape {shape}: "
+                "only a normalization over all feature dims is supported"
+            )
+        return cls(shape, shape, slope=float(module.negative_slope), eps=float(module.eps))
+
+    def aux_size(self) -> int:
+        return self.n_in + 1
+
+
+#: the layer kinds, tried in this order (a subclass of a module type before its base)
+LAYER_KINDS: tuple[type[Layer], ...] = (LinearLayer, Conv2dLayer, LayerNormLeakyLayer, LeakyLayer)
+
+
+def _parse_layer(module: nn.Module, shape: tuple[int, ...]) -> Layer | tuple[int, ...]:
+    """The layer of ``module``, or the new shape for a no-op on the memory layout."""
+    if isinstance(module, nn.Flatten):
+        if module.start_dim != 1 or module.end_dim != -1:
+            raise UnsupportedNetwork(
+                f"nn.Flatten(start_dim={module.start_dim}, end_dim={module.end_dim}) is not supported"
+            )
+        return (math.prod(shape),)
+    if isinstance(module, nn.Identity):
+        return shape
+    for kind in LAYER_KINDS:
+        if isinstance(module, kind.modules):
+            return kind.parse(module, shape)
+    raise UnsupportedNetwork(f"layer {type(module).__name__} ({module}) is not supported by the fused backend")
 
 
 def parse_layers(leaves: list[nn.Module], in_shape: tuple[int, ...]) -> tuple[list[Layer], tuple[int, ...]]:
@@ -107,71 +367,22 @@ def parse_layers(leaves: list[nn.Module], in_shape: tuple[int, ...]) -> tuple[li
     shape: tuple[int, ...] = tuple(int(s) for s in in_shape)
     layers: list[Layer] = []
     for module in leaves:
-        name = type(module).__name__
-        if isinstance(module, nn.Flatten):
-            if module.start_dim != 1 or module.end_dim != -1:
-                raise UnsupportedNetwork(
-                    f"nn.Flatten(start_dim={module.start_dim}, end_dim={module.end_dim}) is not supported"
-                )
-            shape = (math.prod(shape),)
-        elif isinstance(module, nn.Identity):
-            continue
-        elif isinstance(module, nn.Linear):
-            if len(shape) != 1 or shape[0] != module.in_features:
-                raise UnsupportedNetwork(
-                    f"nn.Linear({module.in_features}, {module.out_features}) applied to features of shape {shape}"
-                )
-            out: tuple[int, ...] = (module.out_features,)
-            layers.append(Layer(LINEAR, shape, out, module.weight, module.bias))
-            shape = out
-        elif isinstance(module, nn.Conv2d):
-            if len(shape) != 3 or shape[0] != module.in_channels:
-                raise UnsupportedNetwork(f"{module} applied to features of shape {shape}")
-            if module.groups != 1 or _pair(module.dilation) != (1, 1):
-                raise UnsupportedNetwork(f"{module}: only groups=1 and dilation=1 are supported")
-            if isinstance(module.padding, str) and module.padding != "valid":
-                raise UnsupportedNetwork(f"{module}: padding={module.padding!r} is not supported")
-            if not isinstance(module.padding, str) and _pair(module.padding) != (0, 0):
-                raise UnsupportedNetwork(f"{module}: padding is not supported")
-            kh, kw = _pair(module.kernel_size)
-            sh, sw = _pair(module.stride)
-            h_out, w_out = (shape[1] - kh) // sh + 1, (shape[2] - kw) // sw + 1
-            if h_out < 1 or w_out < 1:
-                raise UnsupportedNetwork(f"{module}: input of shape {shape} is smaller than the kernel")
-            out = (module.out_channels, h_out, w_out)
-            layers.append(Layer(CONV2D, shape, out, module.weight, module.bias, stride=(sh, sw), kernel=(kh, kw)))
-            shape = out
-        elif isinstance(module, LayerNormLeakyReLU):
-            if module.n_feature_dims != len(shape):
-                raise UnsupportedNetwork(
-                    f"LayerNormLeakyReLU(n_feature_dims={module.n_feature_dims}) on features of shape {shape}: "
-                    "only a normalization over all feature dims is supported"
-                )
-            layers.append(Layer(LN_LEAKY, shape, shape, slope=float(module.negative_slope), eps=float(module.eps)))
-        elif isinstance(module, nn.LeakyReLU):
-            layers.append(Layer(LEAKY, shape, shape, slope=float(module.negative_slope)))
-        elif isinstance(module, nn.ReLU):
-            layers.append(Layer(LEAKY, shape, shape, slope=0.0))
-        else:
-            raise UnsupportedNetwork(f"layer {name} ({module}) is not supported by the fused backend")
+        parsed = _parse_layer(module, shape)
         if any(True for _ in module.buffers()):
-            raise UnsupportedNetwork(f"layer {name} has buffers, which the fused backend does not support")
+            raise UnsupportedNetwork(
+                f"layer {type(module).__name__} has buffers, which the fused backend does not support"
+            )
+        if isinstance(parsed, Layer):
+            layers.append(parsed)
+            shape = parsed.out_shape
+        else:
+            shape = parsed
     return layers, shape
-
-
-def _n_columns(layer: Layer) -> int:
-    """Size of the im2col columns of a convolution: ``(C·kh·kw) × (H_out·W_out)``."""
-    return layer.in_shape[0] * layer.kernel[0] * layer.kernel[1] * layer.out_shape[1] * layer.out_shape[2]
 
 
 def network_parameters(layers: list[Layer]) -> list[torch.Tensor]:
     """The parameter tensors of parsed layers, in program order (weight, bias per layer)."""
-    params: list[torch.Tensor] = []
-    for layer in layers:
-        for t in (layer.weight, layer.bias):
-            if t is not None:
-                params.append(t)
-    return params
+    return [t for layer in layers for t in layer.parameters()]
 
 
 def check_tensor(t: torch.Tensor, what: str) -> None:
@@ -184,13 +395,129 @@ def check_tensor(t: torch.Tensor, what: str) -> None:
         raise UnsupportedNetwork(f"{what} is not contiguous")
 
 
+def optimizer_kind(optimizer: torch.optim.Optimizer) -> int:
+    """``OBGD`` or ``ADAPTIVE_OBGD`` for the optimizer's type; anything else is unsupported."""
+    if type(optimizer) is ObGD:
+        return OBGD
+    if type(optimizer) is AdaptiveObGD:
+        return ADAPTIVE_OBGD
+    raise UnsupportedNetwork(
+        f"optimizer {type(optimizer).__name__} is not supported (the fused backend implements ObGD and AdaptiveObGD)"
+    )
+
+
+#: the group hyperparameters read by each optimizer kind, in the order of the hyperparameter block
+_HYPERPARAMETERS = {
+    OBGD: ("lr", "kappa", "gamma", "lamda"),
+    ADAPTIVE_OBGD: ("lr", "kappa", "gamma", "lamda", "beta2", "eps", "bias_correction"),
+}
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Programs
+# ---------------------------------------------------------------------------------------------------------------
+class _Builder:
+    """
+    The layout of a program while its layers are added: one slot holds the input, then per layer its output and
+    aux; after the slots come the activation gradients (one slot's size), the constants and the scratch.
+    """
+
+    def __init__(self, in_size: int) -> None:
+        self.in_size = in_size
+        self.offset = in_size  # the input is at offset 0
+        self.records: list[list[int]] = []
+        self.params: list[torch.Tensor] = []
+        #: per parameter: its gradient and the index of its layer's scratch (-1: none)
+        self.gradients: list[tuple[Gradient, int]] = []
+        self.consts: list[float] = [0.0, 1.0]  # shared constants (gradient factors of biases and free parameters)
+        self.scratch_sizes: list[int] = []
+
+    def _record(self, kind: int) -> list[int]:
+        rec = [0] * RECORD
+        rec[R_KIND] = kind
+        rec[R_W] = rec[R_B] = rec[R_CONST] = rec[R_SCR] = -1
+        self.records.append(rec)
+        return rec
+
+    def _add_params(self, rec: list[int], params: list[torch.Tensor], grads: list[Gradient], scratch: int) -> None:
+        for slot_field, t, grad in zip((R_W, R_B), params, grads, strict=False):
+            rec[slot_field] = len(self.params)
+            self.params.append(t)
+            self.gradients.append((grad, scratch))
+
+    def add(self, layer: Layer, src: int) -> int:
+        """Add ``layer`` reading the slot offset ``src``; returns the offset of its output."""
+        dst = self.offset
+        self.offset += layer.n_out
+        rec = self._record(layer.kind)
+        rec[R_IN], rec[R_OUT], rec[R_NIN], rec[R_NOUT] = src, dst, layer.n_in, layer.n_out
+        rec[R_GIN] = int(src != 0)
+        for index, value in layer.fields().items():
+            rec[index] = value
+        if layer.constants():
+            rec[R_CONST] = len(self.consts)  # made absolute by finish()
+            self.consts.extend(layer.constants())
+        scratch = layer.scratch_size(bool(rec[R_GIN]))
+        if scratch:
+            rec[R_SCR] = len(self.scratch_sizes)  # made absolute by finish()
+            self.scratch_sizes.append(scratch)
+        if layer.aux_size():
+            rec[R_AUX] = self.offset
+            self.offset += layer.aux_size()
+        self._add_params(rec, layer.parameters(), layer.gradients(src, dst), rec[R_SCR])
+        return dst
+
+    def add_free(self, t: torch.Tensor) -> None:
+        """A parameter without gradient (its trace only decays): ``[0] ⊗ z``."""
+        self._add_params(self._record(FREE), [t], [Gradient(Factor(ZERO), Factor(TRACE), 1)], -1)
+
+    def finish(self) -> tuple[np.ndarray, np.ndarray]:
+        """The program array (without addresses) and the workspace."""
+        slot = self.offset
+        grad_off = N_SLOTS * slot
+        const_off = grad_off + slot
+        scratch_abs = np.cumsum([const_off + len(self.consts), *self.scratch_sizes]).tolist()
+        for rec in self.records:
+            if rec[R_CONST] >= 0:
+                rec[R_CONST] += const_off
+            if rec[R_SCR] >= 0:
+                rec[R_SCR] = scratch_abs[rec[R_SCR]]
+        workspace = np.zeros(max(scratch_abs[-1], 1), dtype=np.float32)
+        workspace[const_off : const_off + len(self.consts)] = np.asarray(self.consts, dtype=np.float32)
+        n_rec = len(self.records)
+        net = np.zeros(HEADER + RECORD * n_rec + PARAM * len(self.params), dtype=np.int64)
+        net[[H_NLAYERS, H_NPARAMS, H_SLOT, H_GRAD]] = n_rec, len(self.params), slot, grad_off
+        net[[H_IN, H_NIN]] = 0, self.in_size
+        net[[H_REC, H_PAR, H_CONST]] = HEADER, HEADER + RECORD * n_rec, const_off
+        net[HEADER : HEADER + RECORD * n_rec] = np.asarray(self.records, dtype=np.int64).reshape(-1)
+        resolve: dict[int, Callable[[int, int], int]] = {
+            SLOT: lambda off, _: off,
+            GRAD: lambda off, _: grad_off + off,
+            SCRATCH: lambda off, scratch: scratch_abs[scratch] + off,
+            ONE: lambda off, _: const_off + 1,
+            ZERO: lambda off, _: const_off,
+            TRACE: lambda off, _: -1,
+        }
+        for i, (t, (grad, scratch)) in enumerate(zip(self.params, self.gradients, strict=True)):
+            row = net[H_PAR] + PARAM * i
+            assert grad.d.region not in (SLOT, TRACE), "d must be an absolute workspace region"
+            net[row + P_N] = t.numel()
+            net[row + P_D] = resolve[grad.d.region](grad.d.offset, scratch)
+            net[row + P_X] = resolve[grad.x.region](grad.x.offset, scratch)
+            net[row + P_XSLOT] = int(grad.x.region == SLOT)
+            net[row + P_NOUT] = grad.n_out
+            net[row + P_NIN] = t.numel() // grad.n_out
+        return net, workspace
+
+
 @dataclass
 class Program:
     """
-    A network compiled into the ``int64`` program array of :mod:`sb3_stream.fused.kernels` and its float32
-    workspace. It keeps references to every tensor whose address it holds.
+    A network compiled into the ``int64`` program array of :mod:`sb3_stream.fused.kernels`, its float32 workspace
+    and its float64 hyperparameter block. It keeps references to every tensor whose address it holds.
 
-    Build with :meth:`build`, then bind the optimizer state with :meth:`bind`.
+    Build with :meth:`build`, then bind the optimizer state with :meth:`bind` and fill the hyperparameters with
+    :meth:`set_hyperparameters`.
     """
 
     net: np.ndarray
@@ -200,173 +527,95 @@ class Program:
     out_size: int
     out_offset: int
     slot_size: int
+    #: optimizer kind of the parameter group (``OBGD`` / ``ADAPTIVE_OBGD``)
+    optimizer: int
+    #: the hyperparameter block (layout ``HP_*``), addressed from the header
+    hp: np.ndarray = field(default_factory=lambda: np.zeros(HP_SIZE, dtype=np.float64))
     tensors: list[torch.Tensor] = field(default_factory=list)
+    _read_hp: Callable[[dict[str, Any]], tuple[Any, ...]] = field(init=False, repr=False)
+    _hp_values: tuple[Any, ...] | None = field(default=None, init=False, repr=False)
 
     @classmethod
     def build(
-        cls,
-        trunk: list[Layer],
-        heads: list[Layer],
-        extra_params: list[torch.Tensor],
-        in_size: int,
+        cls, trunk: list[Layer], heads: list[Layer], extra_params: list[torch.Tensor], in_size: int, optimizer: int
     ) -> Program:
         """
         :param trunk: layers applied one after the other to the input
         :param heads: linear layers all applied to the trunk output; their outputs are concatenated
         :param extra_params: parameters updated with the network but without gradient (trace decay only)
         :param in_size: number of input features
+        :param optimizer: optimizer kind of the network's parameter group
         """
-        records: list[list[int]] = []
-        params: list[torch.Tensor] = []
-        consts: list[float] = [0.0, 1.0]  # shared constants (gradient factors of biases and free parameters)
-        offset = 0
-        in_off = offset
-        offset += in_size
-        scratch_sizes: list[int] = []
-
-        def param_row(t: torch.Tensor | None) -> int:
-            if t is None:
-                return -1
-            params.append(t)
-            return len(params) - 1
-
-        def record(layer: Layer, src: int, dst: int) -> list[int]:
-            rec = [0] * RECORD
-            rec[R_KIND] = layer.kind
-            rec[R_IN] = src
-            rec[R_OUT] = dst
-            rec[R_NIN] = layer.n_in
-            rec[R_NOUT] = layer.n_out
-            rec[R_GIN] = int(src != in_off)
-            rec[R_W] = param_row(layer.weight)
-            rec[R_B] = param_row(layer.bias)
-            rec[R_CONST] = -1
-            rec[R_SCR] = -1
-            if layer.kind in (LN_LEAKY, LEAKY):
-                rec[R_CONST] = len(consts)  # made absolute below
-                consts.extend([layer.slope, layer.eps])
-            if layer.kind == CONV2D:
-                rec[R_C], rec[R_H], rec[R_WI] = layer.in_shape
-                rec[R_O], rec[R_HO], rec[R_WO] = layer.out_shape
-                rec[R_KH], rec[R_KW] = layer.kernel
-                rec[R_SH], rec[R_SW] = layer.stride
-                # patches as rows when they are longer than the number of output positions (long inner loops)
-                rec[R_ROWS] = int(layer.in_shape[0] * layer.kernel[0] * layer.kernel[1] >= rec[R_HO] * rec[R_WO])
-                rec[R_SCR] = len(scratch_sizes)  # made absolute below
-                n_cols = _n_columns(layer)
-                # weight gradient, bias gradient, gradient of the im2col columns
-                n_weight = int(layer.weight.numel())  # type: ignore[union-attr]
-                scratch_sizes.append(n_weight + layer.out_shape[0] + (n_cols if rec[R_GIN] else 0))
-            return rec
-
-        src = in_off
+        builder = _Builder(in_size)
+        src = 0
         for layer in trunk:
-            dst = offset
-            offset += layer.n_out
-            rec = record(layer, src, dst)
-            if layer.kind == LN_LEAKY:  # normalized values and 1/σ
-                rec[R_AUX] = offset
-                offset += layer.n_in + 1
-            elif layer.kind == CONV2D:  # im2col columns
-                rec[R_AUX] = offset
-                offset += _n_columns(layer)
-            records.append(rec)
-            src = dst
-        out_offset = src
-        out_size = trunk[-1].n_out if trunk else in_size
+            src = builder.add(layer, src)
+        out_offset, out_size = src, (trunk[-1].n_out if trunk else in_size)
         if heads:
-            feat = src
-            out_offset = offset
-            out_size = 0
+            out_offset, out_size = builder.offset, sum(head.n_out for head in heads)
             for head in heads:
                 if head.kind != LINEAR:
                     raise UnsupportedNetwork("network heads must be linear layers")
-                records.append(record(head, feat, offset))
-                offset += head.n_out
-                out_size += head.n_out
+                builder.add(head, src)
         for t in extra_params:
-            rec = [0] * RECORD
-            rec[R_KIND] = FREE
-            rec[R_W] = param_row(t)
-            rec[R_B] = rec[R_CONST] = rec[R_SCR] = -1
-            records.append(rec)
-        slot = offset
-        grad_off = N_SLOTS * slot
-        const_off = grad_off + slot
-        scratch_off = const_off + len(consts)
-        scratch_abs = []
-        pos = scratch_off
-        for size in scratch_sizes:
-            scratch_abs.append(pos)
-            pos += size
-        ws_size = pos
-        for rec in records:
-            if rec[R_CONST] >= 0:
-                rec[R_CONST] += const_off
-            if rec[R_SCR] >= 0:
-                rec[R_SCR] = scratch_abs[rec[R_SCR]]
-        workspace = np.zeros(max(ws_size, 1), dtype=np.float32)
-        workspace[const_off : const_off + len(consts)] = np.asarray(consts, dtype=np.float32)
-        n_rec = len(records)
-        net = np.zeros(HEADER + RECORD * n_rec + PARAM * len(params), dtype=np.int64)
-        net[H_NLAYERS] = n_rec
-        net[H_NPARAMS] = len(params)
-        net[H_WS] = workspace.ctypes.data
-        net[H_WSSIZE] = workspace.size
-        net[H_SLOT] = slot
-        net[H_GRAD] = grad_off
-        net[H_IN] = in_off
-        net[H_NIN] = in_size
-        net[H_OUT] = out_offset
-        net[H_NOUT] = out_size
-        net[H_REC] = HEADER
-        net[H_PAR] = HEADER + RECORD * n_rec
-        net[H_CONST] = const_off
-        for i, rec in enumerate(records):
-            net[HEADER + RECORD * i : HEADER + RECORD * (i + 1)] = rec
-        for i, t in enumerate(params):
-            net[net[H_PAR] + PARAM * i + P_N] = t.numel()
-        return cls(net, workspace, params, in_size, out_size, out_offset, slot)
+            builder.add_free(t)
+        net, workspace = builder.finish()
+        net[[H_OUT, H_NOUT, H_OPT]] = out_offset, out_size, optimizer
+        program = cls(net, workspace, builder.params, in_size, out_size, out_offset, int(net[H_SLOT]), optimizer)
+        net[H_WS], net[H_WSSIZE], net[H_HP] = workspace.ctypes.data, workspace.size, program.hp.ctypes.data
+        program._read_hp = operator.itemgetter(*_HYPERPARAMETERS[optimizer])
+        return program
 
-    def bind(
-        self, traces: list[torch.Tensor], second_moments: list[torch.Tensor] | None, steps: list[torch.Tensor] | None
-    ) -> None:
+    def bind(self, state: dict[Any, dict[str, Any]]) -> None:
         """
-        Write the addresses of the parameters and of their optimizer state into the program.
-
-        :param traces: one eligibility trace per parameter (same order as :attr:`params`)
-        :param second_moments: Adaptive ObGD second moments, or ``None`` for ObGD
-        :param steps: Adaptive ObGD step counters (0-dim float64 tensors), or ``None`` for ObGD
+        Write the addresses of the parameters and of their optimizer state (``optimizer.state``) into the program,
+        creating zero traces (and Adaptive ObGD moments and step counters) where absent, as the optimizers do on
+        their first step.
         """
-        net = self.net
         tensors: list[torch.Tensor] = []
         for i, p in enumerate(self.params):
-            row = int(net[H_PAR]) + PARAM * i
+            row = int(self.net[H_PAR]) + PARAM * i
             check_tensor(p, "a parameter")
-            z = traces[i]
-            check_tensor(z, "an eligibility trace")
-            if z.shape != p.shape:
-                raise UnsupportedNetwork(
-                    f"eligibility trace of shape {tuple(z.shape)} for a parameter of shape {tuple(p.shape)}"
-                )
-            net[row + P_W] = p.data_ptr()
-            net[row + P_Z] = z.data_ptr()
-            tensors += [p, z]
-            if second_moments is not None and steps is not None:
-                v, s = second_moments[i], steps[i]
-                check_tensor(v, "a second moment")
-                if v.shape != p.shape:
-                    raise UnsupportedNetwork("second moment and parameter shapes differ")
-                if s.dtype != torch.float64 or s.numel() != 1 or s.device.type != "cpu":
-                    raise UnsupportedNetwork("Adaptive ObGD step counters must be one-element float64 CPU tensors")
-                net[row + P_V] = v.data_ptr()
-                net[row + P_STEP] = s.data_ptr()
-                tensors += [v, s]
-            else:
-                net[row + P_V] = 0
-                net[row + P_STEP] = 0
-        net[H_ADAPTIVE] = int(second_moments is not None)
+            entries = state[p]
+            keys = [TRACE_KEY] + (["second_moment"] if self.optimizer == ADAPTIVE_OBGD else [])
+            for key, index in zip(keys, (P_Z, P_V), strict=False):
+                if key not in entries:
+                    entries[key] = torch.zeros_like(p, memory_format=torch.preserve_format)
+                t = entries[key]
+                check_tensor(t, f"an optimizer state tensor ({key})")
+                if t.shape != p.shape:
+                    raise UnsupportedNetwork(f"{key} of shape {tuple(t.shape)}, parameter of shape {tuple(p.shape)}")
+                self.net[row + index] = t.data_ptr()
+                tensors.append(t)
+            self.net[row + P_W] = p.data_ptr()
+            self.net[row + P_STEP] = self._bind_step(entries) if self.optimizer == ADAPTIVE_OBGD else 0
+            tensors += [p, *([entries["step"]] if self.optimizer == ADAPTIVE_OBGD else [])]
         self.tensors = tensors
+
+    @staticmethod
+    def _bind_step(entries: dict[str, Any]) -> int:
+        if "step" not in entries:
+            entries["step"] = torch.zeros((), dtype=torch.float64)
+        s = entries["step"]
+        if not (torch.is_tensor(s) and s.dtype == torch.float64 and s.numel() == 1 and s.device.type == "cpu"):
+            raise UnsupportedNetwork("Adaptive ObGD step counters must be one-element float64 CPU tensors")
+        return int(s.data_ptr())
+
+    def set_hyperparameters(self, group: dict[str, Any]) -> None:
+        """
+        Fill the hyperparameter block from the optimizer group ``group`` (``lr``, ``kappa``, ``gamma``, ``lamda``
+        and for Adaptive ObGD ``beta2``, ``eps``, ``bias_correction``); it is rewritten only when a value changed.
+
+        :raises KeyError: when the group lacks one of them
+        """
+        values = self._read_hp(group)
+        if values == self._hp_values:
+            return
+        hp = self.hp
+        hp[HP_LR], hp[HP_KAPPA], hp[HP_DECAY] = float(values[0]), float(values[1]), float(values[2] * values[3])
+        if self.optimizer == ADAPTIVE_OBGD:
+            hp[HP_BETA2], hp[HP_EPS], hp[HP_BC] = float(values[4]), float(values[5]), 1.0 if values[6] else 0.0
+        self._hp_values = values
 
     def slot_view(self, slot: int) -> np.ndarray:
         """The activation slot ``slot`` of the workspace (a view)."""
