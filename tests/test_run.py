@@ -61,7 +61,7 @@ def test_learn_calls_back_every_step_and_logs_the_update_statistics(tmp_path: Pa
     model = make(name, backend)
     model.set_logger(configure(str(tmp_path), ["csv"]))
     counter = CountSteps()
-    model.learn(300, callback=counter, log_interval=None)
+    model.learn(300, callback=counter, log_interval=10_000)  # (one dump, at the end)
     assert model.learner_backend == backend
     assert counter.timesteps == list(range(1, 301))
     assert model._n_updates == 300

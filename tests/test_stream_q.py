@@ -29,8 +29,8 @@ from torch import nn
 
 from sb3_stream import StreamQ
 from sb3_stream.common.layers import LayerNormLeakyReLU, LeakyReLU
-from sb3_stream.learners.autograd import AutogradValueLearner
 from sb3_stream.common.optim import ObGD
+from sb3_stream.learners.autograd import AutogradValueLearner
 from sb3_stream.stream_q.policies import AtariPolicy, CnnPolicy, MinAtarPolicy, StreamQPolicy
 
 

@@ -465,7 +465,7 @@ class StreamAlgorithm(BaseAlgorithm):
         self._build_learner()
         self.logger.record("config/backend", self.learner_backend, exclude="stdout")
         if new_episode or self._last_input is None:
-            self._last_input = self.obs_normalizer.update_normalize(self._last_obs)
+            self._last_input = self.obs_normalizer.update_normalize(cast(np.ndarray, self._last_obs))
         callback.on_training_start(locals(), globals())
         callback.on_rollout_start()
         undo = _StatisticsUndo(self.obs_normalizer.statistics, self.reward_scaler)
@@ -497,7 +497,7 @@ class StreamAlgorithm(BaseAlgorithm):
         :return: what SB3's callbacks see of the step: the actions sent to the env, and its returns
         """
         normalize = self.obs_normalizer.update_normalize
-        obs = self._last_input
+        obs = cast(np.ndarray, self._last_input)
         try:
             learner_action, actions = self._stream_step(obs)
         except DivergenceError:
@@ -506,7 +506,8 @@ class StreamAlgorithm(BaseAlgorithm):
                 self._undo_step(undo)
             raise
         undo.save()
-        new_obs, rewards, dones, infos = self.env.step(actions)  # type: ignore[union-attr]
+        step = cast(VecEnv, self.env).step(actions)
+        new_obs, rewards, dones, infos = cast(np.ndarray, step[0]), step[1], step[2], step[3]
         self.num_timesteps += 1
         reward = float(rewards[0])
         if not math.isfinite(reward):

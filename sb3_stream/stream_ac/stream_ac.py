@@ -142,7 +142,7 @@ class StreamAC(StreamAlgorithm):
             raise TypeError(f"StreamAC needs a StreamACPolicy subclass, got {type(policy).__name__}")
         self.policy = policy.to(self.device)
         gaussian = isinstance(self.action_space, spaces.Box)
-        self._action_dim = int(np.prod(self.action_space.shape)) if gaussian else 1
+        self._action_dim = int(np.prod(self.action_space.shape or (1,)))
         if self.action_draws is None:
             self.action_draws = ActionDraws(self.rng, self._action_dim, gaussian)
         else:  # loaded: one generator for both (a save pickles the attributes one by one)
