@@ -469,18 +469,40 @@ class StreamAlgorithm(BaseAlgorithm):
         callback.on_training_start(locals(), globals())
         callback.on_rollout_start()
         undo = _StatisticsUndo(self.obs_normalizer.statistics, self.reward_scaler)
+        env = cast(VecEnv, self.env)
         while self.num_timesteps < total_timesteps:
-            actions, new_obs, rewards, dones, infos = self._learn_step(undo)
+            obs = cast(np.ndarray, self._last_input)
+            try:
+                learner_action, actions = self._stream_step(obs)  # A ~ π(·|S)
+            except DivergenceError:
+                # the last update left weights with non-finite outputs: undo it where the learner can
+                if undo.saved and self.learner is not None and self.learner.undo_last_update():
+                    self._undo_step(undo)
+                raise
+            undo.save()
+            step = env.step(actions)
+            new_obs, rewards, dones, infos = cast(np.ndarray, step[0]), step[1], step[2], step[3]
+            self.num_timesteps += 1
+            reward, done = float(rewards[0]), bool(dones[0])
+            if not math.isfinite(reward):
+                check_finite(np.zeros(1), rewards)
+            next_obs, terminated, new_input = self._arriving_inputs(new_obs, done, infos[0])
+            try:
+                self._stream_update(obs, learner_action, reward, next_obs, terminated, done, new_input)
+            except DivergenceError:
+                self._undo_step(undo)  # the learner wrote nothing; the statistics are put back
+                raise
+            self._last_obs, self._last_input, self._last_episode_starts = new_obs, new_input, dones
             self._update_current_progress_remaining(self.num_timesteps, total_timesteps)
             if not self._constant_lr:
                 self._update_learning_rate(self.policy.optimizer)
-            if dones[0]:  # Monitor's "episode" info (and "is_success") only come with an episode end
+            if done:  # Monitor's "episode" info (and "is_success") only come with an episode end
                 self._update_info_buffer(infos, dones)
                 self._episode_num += 1
             callback.update_locals(locals())
             if not callback.on_step():
                 break
-            if dones[0] and log_interval is not None and self._episode_num % log_interval == 0:
+            if done and log_interval is not None and self._episode_num % log_interval == 0:
                 self.dump_logs()
         if log_interval is not None and self.num_timesteps > self._last_dump_timesteps:
             self.dump_logs()  # the steps since the last episode-end dump (a short run still logs its scalars)
@@ -488,46 +510,21 @@ class StreamAlgorithm(BaseAlgorithm):
         callback.on_training_end()
         return self
 
-    def _learn_step(self, undo: _StatisticsUndo) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[dict]]:
+    def _arriving_inputs(
+        self, new_obs: np.ndarray, done: bool, info: dict[str, Any]
+    ) -> tuple[np.ndarray, bool, np.ndarray]:
         """
-        One environment step and its update. Observations are normalized once, as they arrive (statistics
-        updated first: the paper's order). After a divergence the statistics are as before the step.
+        Normalize the observations of a step as they arrive (statistics updated first: the paper's order).
 
-        :param undo: the copy of the observation and reward statistics taken before each step
-        :return: what SB3's callbacks see of the step: the actions sent to the env, and its returns
+        :return: S′ (the terminal observation at an episode end), whether it is terminal (not a time-limit
+            truncation), and the observation acted on next
         """
         normalize = self.obs_normalizer.update_normalize
-        obs = cast(np.ndarray, self._last_input)
-        try:
-            learner_action, actions = self._stream_step(obs)
-        except DivergenceError:
-            # the last update left weights with non-finite outputs: undo it where the learner can
-            if undo.saved and self.learner is not None and self.learner.undo_last_update():
-                self._undo_step(undo)
-            raise
-        undo.save()
-        step = cast(VecEnv, self.env).step(actions)
-        new_obs, rewards, dones, infos = cast(np.ndarray, step[0]), step[1], step[2], step[3]
-        self.num_timesteps += 1
-        reward = float(rewards[0])
-        if not math.isfinite(reward):
-            check_finite(np.zeros(1), rewards)
-        done = bool(dones[0])
-        if done:
-            info = infos[0]
-            next_obs = normalize(info["terminal_observation"][None], "environment (terminal observation)")
-            terminated = not info.get("TimeLimit.truncated", False)
+        if not done:
             new_input = normalize(new_obs)
-        else:
-            next_obs = new_input = normalize(new_obs)
-            terminated = False
-        try:
-            self._stream_update(obs, learner_action, reward, next_obs, terminated, done, new_input)
-        except DivergenceError:
-            self._undo_step(undo)  # the learner wrote nothing; the statistics are put back
-            raise
-        self._last_obs, self._last_input, self._last_episode_starts = new_obs, new_input, dones
-        return actions, new_obs, rewards, dones, infos
+            return new_input, False, new_input
+        next_obs = normalize(info["terminal_observation"][None], "environment (terminal observation)")
+        return next_obs, not info.get("TimeLimit.truncated", False), normalize(new_obs)
 
     def _undo_step(self, undo: _StatisticsUndo) -> None:
         """
