@@ -2,8 +2,9 @@
 Cost of one stream-x update: the autograd learners (``AutogradACLearner``, ``AutogradValueLearner``)
 against the fused numba learners, on the paper's networks, one thread, no environment.
 
-Per case it prints the median µs of the whole per-step learner work (Stream AC: ``act`` + ``update``;
-Stream Q: ``values(S)`` + ``values(S′)`` + ``update``) and of the ``update`` call alone, over a stream of
+Per case it prints the median µs of the whole per-step learner work (Stream AC: ``act`` + ``update_and_act``;
+Stream Q: ``values(S)`` + ``values(S′)`` + ``update``) and of the update call alone (``update_and_act``, which
+also prepares the next action, or ``update``), over a stream of
 random transitions with an episode end every 50 steps, plus the numba compile and cache-load times
 (measured in fresh subprocesses).
 
@@ -71,24 +72,25 @@ def _median_us(samples: list[float]) -> float:
     return statistics.median(samples) * 1e6
 
 
-def _run_ac(learner: Any, obs_dim: int, act_dim: int, steps: int, seed: int = 0) -> tuple[float, float]:
+def _run_ac(learner: Any, obs_dim: int, steps: int, seed: int = 0) -> tuple[float, float]:
     rng = np.random.default_rng(seed)
     stream = rng.standard_normal((steps + WARMUP + 1, 1, obs_dim)).astype(np.float32)
-    noises = rng.standard_normal((steps + WARMUP, act_dim)).astype(np.float32)
     rewards = rng.standard_normal(steps + WARMUP)
     per_step, per_update = [], []
     clock = time.perf_counter
+    obs = stream[0]
     for t in range(steps + WARMUP):
-        obs, next_obs = stream[t], stream[t + 1]
+        next_obs = stream[t + 1]  # (act finds the action prepared for this same array by the last update)
         end = t % EPISODE == EPISODE - 1
         t0 = clock()
-        action = learner.act(obs, noises[t])
+        action, _ = learner.act(obs)
         t1 = clock()
-        learner.update(obs, action, float(rewards[t]), next_obs, end, end)
+        learner.update_and_act(obs, action, float(rewards[t]), next_obs, end, end, next_obs)
         t2 = clock()
         if t >= WARMUP:
             per_step.append(t2 - t0)
             per_update.append(t2 - t1)
+        obs = next_obs
     return _median_us(per_step), _median_us(per_update)
 
 
@@ -143,9 +145,9 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     _configure()
 
-    from sb3_stream.common.learners import AutogradValueLearner
+    from sb3_stream.common.learner import ActionDraws
     from sb3_stream.fused.learners import FusedACLearner, FusedValueLearner, compile_seconds, load_kernels
-    from sb3_stream.stream_ac.stream_ac import AutogradACLearner
+    from sb3_stream.learners import AutogradACLearner, AutogradValueLearner
 
     load_kernels()
     print(f"kernels ready in this process after {compile_seconds():.2f} s (compile or cache load)")
@@ -157,9 +159,11 @@ def main(argv: list[str] | None = None) -> None:
 
     def ac_case() -> tuple[tuple[float, float], tuple[float, float]]:
         policy = _ac_policy(18, 6)
-        auto = _run_ac(AutogradACLearner(policy, 0.99, 0.01), 18, 6, max(args.steps // 3, 500))
+        draws = ActionDraws(np.random.default_rng(1), 6, gaussian=True)
+        auto = _run_ac(AutogradACLearner(policy, 0.99, 0.01, draws), 18, max(args.steps // 3, 500))
         policy = _ac_policy(18, 6)
-        fused = _run_ac(FusedACLearner(policy, policy.optimizer, 0.99, 0.01), 18, 6, args.steps)
+        draws = ActionDraws(np.random.default_rng(1), 6, gaussian=True)
+        fused = _run_ac(FusedACLearner(policy, 0.99, 0.01, draws), 18, args.steps)
         return auto, fused
 
     def q_case(kind: str, n_actions: int, hidden: int = 128, divide: int = 3) -> Callable[[], Any]:
@@ -193,7 +197,10 @@ def main(argv: list[str] | None = None) -> None:
             f"{auto_upd:>11.1f}us {fused_upd:>8.1f}us",
             flush=True,
         )
-    print("step = Stream AC: act + update; Stream Q: values(S) + values(S') + update. Medians, 1 thread.")
+    print(
+        "step = Stream AC: act + update_and_act; Stream Q: values(S) + values(S') + update. "
+        "upd = update_and_act / update. Medians, 1 thread."
+    )
 
 
 if __name__ == "__main__":

@@ -11,6 +11,7 @@ import math
 import os
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -23,16 +24,13 @@ from torch import nn
 
 from sb3_stream.common.init import sparse_init_
 from sb3_stream.common.layers import LayerNormLeakyReLU, LeakyReLU
+from sb3_stream.common.learner import S_COUNT, ActionDraws
 from sb3_stream.common.optim import TRACE_KEY, AdaptiveObGD, ObGD, TraceAdam
-from sb3_stream.fused import network as fused_network
-from sb3_stream.fused.learners import (
-    FusedACLearner,
-    FusedValueLearner,
-    fused_available,
-    make_fused_ac_learner,
-    make_fused_value_learner,
-)
-from sb3_stream.fused.network import leaf_modules
+from sb3_stream.common.utils import DivergenceError
+from sb3_stream.fused.layout import GAUSSIAN, I_C, N_WMAX, SAFE_WEIGHT
+from sb3_stream.fused.learners import FusedACLearner, FusedValueLearner, fused_available
+from sb3_stream.fused.network import UnsupportedNetwork, leaf_modules
+from sb3_stream.learners import AutogradACLearner, AutogradValueLearner, make_ac_learner, make_value_learner
 
 pytestmark = pytest.mark.skipif(not fused_available(), reason="numba is not installed")
 
@@ -79,6 +77,14 @@ def _max_rel_diff(a: list[torch.Tensor], b: list[torch.Tensor]) -> float:
 
 def _traces(optimizer: torch.optim.Optimizer, params: list[torch.Tensor]) -> list[torch.Tensor]:
     return [optimizer.state[p][TRACE_KEY] for p in params]
+
+
+def _draws(continuous: bool, seed: int = 11) -> ActionDraws:
+    return ActionDraws(np.random.default_rng(seed), 6 if continuous else 1, gaussian=continuous)
+
+
+def _fused_ac(policy: Any, continuous: bool, seed: int = 11) -> FusedACLearner:
+    return FusedACLearner(policy, GAMMA, TAU, _draws(continuous, seed))
 
 
 def _reward(rng: np.random.Generator) -> float:
@@ -220,16 +226,10 @@ def _atari_q(n_actions: int = 4) -> nn.Module:
 # ---------------------------------------------------------------------------------------------------------------
 # Layout and parsing
 # ---------------------------------------------------------------------------------------------------------------
-def test_program_layout_matches_kernels() -> None:
-    from sb3_stream.fused import kernels
+def test_kernels_use_the_layout_module() -> None:
+    from sb3_stream.fused import kernels, layout
 
-    names = [
-        n for n in dir(fused_network) if n.isupper() and n.split("_")[0] in ("H", "R", "P", "HEADER", "RECORD", "PARAM")
-    ]
-    names += ["LINEAR", "LN_LEAKY", "LEAKY", "CONV2D", "FREE"]
-    assert len(names) > 30
-    for name in names:
-        assert getattr(fused_network, name) == getattr(kernels, name), name
+    assert kernels.compiled_layout_stamp() == layout.LAYOUT_STAMP
 
 
 def test_leaf_modules_order() -> None:
@@ -246,80 +246,69 @@ def test_leaf_modules_order() -> None:
 @pytest.mark.parametrize("dist", ["gaussian", "softmax"])
 def test_ac_prepared_next_action_is_the_acted_one(dist: str) -> None:
     """
-    The three ways to act -- act() then update(), update() told the next observation, and update_and_act() --
-    give bit-identical actions and weights; a torch write to the weights invalidates a prepared action.
+    The action that update_and_act prepares for the next observation is the one act computes afresh (acting on
+    a copy of the array, which nothing was prepared for): bit-identical actions, reports and weights; a torch
+    write to the weights invalidates a prepared action.
     """
     continuous = dist == "gaussian"
     action_space = spaces.Box(-0.5, 0.5, (6,)) if continuous else spaces.Discrete(4)
-    low = high = None
-    if continuous:
-        low, high = np.full(6, -0.5, dtype=np.float32), np.full(6, 0.5, dtype=np.float32)
     base = _ac_policy(action_space)
-    policies = [copy.deepcopy(base) for _ in range(3)]
-    learners = [make_fused_ac_learner(p, p.optimizer, GAMMA, TAU)[0] for p in policies]
-    assert all(isinstance(lrn, FusedACLearner) for lrn in learners)
+    policies = [copy.deepcopy(base) for _ in range(2)]
+    learners = [_fused_ac(p, continuous) for p in policies]
     rng = np.random.default_rng(3)
-    obs = [rng.standard_normal((1, 18)).astype(np.float32)] * 3
-    noise = rng.standard_normal(6) if continuous else rng.random(1)
-    prepared: tuple[Any, Any] | None = None
+    obs = rng.standard_normal((1, 18)).astype(np.float32)
     for _ in range(300):
-        if continuous:
-            a0, e0 = learners[0].act_clipped(obs[0], noise, low, high)
-            a1, e1 = learners[1].act_clipped(obs[1], noise, low, high)
-            np.testing.assert_array_equal(e1, e0)
-            np.testing.assert_array_equal(e0, np.minimum(np.maximum(a0, low), high)[None])
-        else:
-            a0 = learners[0].act(obs[0], noise)
-            a1 = learners[1].act(obs[1], noise)
-            e0 = a0[None]
-        if prepared is None:
-            assert not learners[2].prepared(obs[2])
-            a2 = learners[2].act_clipped(obs[2], noise, low, high)[0] if continuous else learners[2].act(obs[2], noise)
-        else:
-            assert learners[2].prepared(obs[2])
-            a2, e2 = prepared
-            np.testing.assert_array_equal(e2, e0)
+        fresh = obs.copy()
+        (a0, e0), (a1, e1) = learners[0].act(obs), learners[1].act(fresh)
         np.testing.assert_array_equal(a0, a1)
-        np.testing.assert_array_equal(a0, a2)
+        np.testing.assert_array_equal(e0, e1)
+        if continuous:
+            assert a0.dtype == np.float32 and a0.shape == (6,) and e0.shape == (1, 6)
+            np.testing.assert_array_equal(e0, np.minimum(np.maximum(a0, -0.5), 0.5)[None])
+        else:
+            assert a0.dtype == np.int64 and a0.shape == () and e0.shape == (1,)
         next_obs = rng.standard_normal((1, 18)).astype(np.float32)
         reward, end = _reward(rng), rng.random() < 1 / 40
         terminated = end and rng.random() < 0.5
         new_obs = rng.standard_normal((1, 18)).astype(np.float32) if end else next_obs
-        noise = rng.standard_normal(6) if continuous else rng.random(1)
-        i0 = learners[0].update(obs[0], a0, reward, next_obs, terminated, end)
-        i1 = learners[1].update(obs[1], a1, reward, next_obs, terminated, end, next_act_obs=new_obs)
-        i2, n2, ne2 = learners[2].update_and_act(
-            obs[2], a2, reward, next_obs, terminated, end, new_obs, noise, low, high
-        )
-        assert i0 == i1 == i2
-        assert n2 is not None and ne2 is not None
-        prepared = (n2, ne2)
-        obs = [new_obs.copy(), new_obs, new_obs]
-    for p in policies[1:]:
-        for w, w0 in zip(p.parameters(), policies[0].parameters(), strict=True):
-            assert torch.equal(w, w0)
+        i0 = learners[0].update_and_act(obs, a0, reward, next_obs, terminated, end, new_obs)
+        i1 = learners[1].update_and_act(fresh, a1, reward, next_obs, terminated, end, new_obs.copy())
+        assert i0 == i1
+        obs = new_obs
+    for w, w0 in zip(policies[1].parameters(), policies[0].parameters(), strict=True):
+        assert torch.equal(w, w0)
+    assert learners[0].pop_statistics() == learners[1].pop_statistics()
     # a torch write (load_state_dict, as set_parameters does) invalidates the prepared action
-    policies[2].load_state_dict(policies[0].state_dict())
-    assert not learners[2].prepared(obs[2])
+    changed = copy.deepcopy(policies[0])
     with torch.no_grad():
-        next(policies[2].parameters()).mul_(0.5)
-    recomputed = learners[2].act(obs[2], noise)
-    reference = make_fused_ac_learner(policies[2], policies[2].optimizer, GAMMA, TAU)[0]
-    np.testing.assert_array_equal(recomputed, reference.act(obs[2], noise))
+        for p in changed.parameters():
+            p.mul_(0.5)
+    policies[0].load_state_dict(changed.state_dict())
+    policies[1].load_state_dict(changed.state_dict())
+    np.testing.assert_array_equal(learners[0].act(obs)[1], learners[1].act(obs.copy())[1])
+    reference = FusedACLearner(changed, GAMMA, TAU, copy.deepcopy(learners[0].draws))
+    np.testing.assert_array_equal(learners[0].act(obs)[1], reference.act(obs)[1])
 
 
-def test_ac_act_clipped_keeps_nan() -> None:
+def test_ac_action_clipping_and_non_finite_actions() -> None:
     policy = _ac_policy(spaces.Box(-1, 1, (6,)))
-    learner = make_fused_ac_learner(policy, policy.optimizer, GAMMA, TAU)[0]
+    learner = _fused_ac(policy, True)
     with torch.no_grad():
         policy.action_net.bias[2] = float("nan")
-    learner.clear_cache()
-    low, high = np.full(6, -1, dtype=np.float32), np.full(6, 1, dtype=np.float32)
-    action, env_action = learner.act_clipped(np.zeros((1, 18), np.float32), np.full(6, 5.0), low, high)
-    assert np.isnan(action[2]) and np.isnan(env_action[0, 2])
+        policy.action_net.bias[3] = float("inf")
+    # the kernel: a NaN stays NaN in the clipped action, an infinite one is clipped, and the sample is reported
+    x, noise = np.zeros(18, np.float32), np.full(6, 5.0)
+    low, high = np.full(6, -1, np.float32), np.full(6, 1, np.float32)
+    action, env_action = np.empty(6, np.float32), np.empty((1, 6), np.float32)
+    net = learner._actor.program.net
+    assert learner._k.ac_act(net, x, noise, GAUSSIAN, action, low, high, env_action) == -1
+    assert np.isnan(action[2]) and np.isnan(env_action[0, 2]) and env_action[0, 3] == 1.0
     assert np.all(np.abs(np.delete(env_action[0], 2)) <= 1.0)
-    with pytest.raises(ValueError, match="standard draws"):
-        learner.act(np.zeros((1, 18), np.float32), np.zeros(2))
+    # the learners refuse to act
+    with pytest.raises(DivergenceError, match="action is not finite"):
+        learner.act(x[None])
+    with pytest.raises(DivergenceError, match="action is not finite"):
+        AutogradACLearner(policy, GAMMA, TAU, _draws(True)).act(x[None])
 
 
 AC_CASES = [
@@ -336,7 +325,7 @@ def test_ac_matches_autograd(dist: str, optimizer_class: type, optimizer_kwargs:
     action_space = spaces.Box(-1, 1, (6,)) if continuous else spaces.Discrete(4)
     policy = _ac_policy(action_space, optimizer_class, **optimizer_kwargs)
     reference = ReferenceAC(copy.deepcopy(policy), continuous)
-    learner, reason = make_fused_ac_learner(policy, policy.optimizer, GAMMA, TAU)
+    learner, reason = make_ac_learner(policy, GAMMA, TAU, _draws(continuous), "fused")
     assert isinstance(learner, FusedACLearner), reason
     assert learner.compile_seconds >= 0.0
 
@@ -346,8 +335,8 @@ def test_ac_matches_autograd(dist: str, optimizer_class: type, optimizer_kwargs:
     for t in range(n_steps):
         for opt in (policy.optimizer, reference.optimizer):
             _set_lr(opt, _lr_schedule(t, min(100, n_steps // 6)))
-        noise = rng.standard_normal(6).astype(np.float32) if continuous else rng.random(1)
-        action = learner.act(obs, noise)
+        noise = learner.draws.peek().astype(np.float32)
+        action, _ = learner.act(obs)
         ref_action = reference.act(obs, noise)
         if continuous:
             assert action.dtype == np.float32 and action.shape == (6,)
@@ -359,7 +348,8 @@ def test_ac_matches_autograd(dist: str, optimizer_class: type, optimizer_kwargs:
         reward = _reward(rng)
         end = rng.random() < 1 / 50 and t < n_steps - 1
         terminated = end and rng.random() < 0.5
-        info = learner.update(obs, action, reward, next_obs, terminated, end)
+        new_obs = rng.standard_normal((1, 18)).astype(np.float32) if end else next_obs
+        info = learner.update_and_act(obs, action, reward, next_obs, terminated, end, new_obs)
         delta, entropy, scale_a, scale_c = reference.update(obs, ref_action, reward, next_obs, terminated, end)
         assert info.delta == pytest.approx(delta, rel=1e-4, abs=TOL)
         assert info.entropy == pytest.approx(entropy, rel=1e-4, abs=TOL)
@@ -369,8 +359,12 @@ def test_ac_matches_autograd(dist: str, optimizer_class: type, optimizer_kwargs:
         deltas.append(delta)
         scales_a.append(scale_a)
         scales_c.append(scale_c)
-        obs = next_obs
+        obs = new_obs
 
+    count, sums = learner.pop_statistics()
+    assert count == n_steps and sums["abs_td_error"] == pytest.approx(sum(map(abs, deltas)), rel=1e-4)
+    assert sums["critic_step_scale"] == pytest.approx(sum(scales_c), rel=1e-4)
+    assert learner.stats[S_COUNT] == 0.0
     params, ref_params = list(policy.parameters()), list(reference.policy.parameters())
     assert _max_diff(params, ref_params) <= TOL
     traces = _traces(policy.optimizer, params)
@@ -392,19 +386,19 @@ def test_ac_cnn_policy_matches_autograd() -> None:
     policies = pytest.importorskip("sb3_stream.stream_ac.policies")
     policy = policies.CnnPolicy(spaces.Box(0, 1, (4, 10, 10), np.float32), spaces.Discrete(3), lambda _: 1.0)
     reference = ReferenceAC(copy.deepcopy(policy), continuous=False)
-    learner, reason = make_fused_ac_learner(policy, policy.optimizer, GAMMA, TAU)
-    assert learner is not None, reason
+    learner, reason = make_ac_learner(policy, GAMMA, TAU, _draws(False), "auto")
+    assert isinstance(learner, FusedACLearner), reason
     rng = np.random.default_rng(6)
     obs = rng.standard_normal((1, 4, 10, 10)).astype(np.float32)
     for t in range(150):
         for opt in (policy.optimizer, reference.optimizer):
             _set_lr(opt, _lr_schedule(t, 25))
-        noise = rng.random(1)
-        action = learner.act(obs, noise)
+        noise = learner.draws.peek().copy()
+        action, _ = learner.act(obs)
         assert int(action) == int(reference.act(obs, noise))
         next_obs = rng.standard_normal((1, 4, 10, 10)).astype(np.float32)
         reward, end = _reward(rng), t % 50 == 49
-        info = learner.update(obs, action, reward, next_obs, False, end)
+        info = learner.update_and_act(obs, action, reward, next_obs, False, end, next_obs)
         delta, _, scale_a, scale_c = reference.update(obs, action, reward, next_obs, False, end)
         assert info.delta == pytest.approx(delta, rel=1e-4, abs=TOL)
         assert (info.actor_scale, info.critic_scale) == pytest.approx((scale_a, scale_c), rel=1e-4)
@@ -414,26 +408,32 @@ def test_ac_cnn_policy_matches_autograd() -> None:
     assert _max_diff(_traces(policy.optimizer, params), _traces(reference.optimizer, ref_params)) <= TOL
 
 
-def test_ac_matches_package_autograd_learner() -> None:
-    stream_ac = pytest.importorskip("sb3_stream.stream_ac.stream_ac")
-    policy = _ac_policy(spaces.Box(-1, 1, (6,)))
+@pytest.mark.parametrize("dist", ["gaussian", "softmax"])
+def test_ac_matches_package_autograd_learner(dist: str) -> None:
+    continuous = dist == "gaussian"
+    policy = _ac_policy(spaces.Box(-1, 1, (6,)) if continuous else spaces.Discrete(4))
     ref_policy = copy.deepcopy(policy)
     ref_policy.optimizer = _fresh_optimizer(ref_policy.optimizer)
-    autograd = stream_ac.AutogradACLearner(ref_policy, GAMMA, TAU)
-    learner = FusedACLearner(policy, policy.optimizer, GAMMA, TAU)
+    autograd, message = make_ac_learner(ref_policy, GAMMA, TAU, _draws(continuous), "autograd")
+    assert isinstance(autograd, AutogradACLearner) and message == "requested"
+    learner = _fused_ac(policy, continuous)
     rng = np.random.default_rng(2)
     obs = rng.standard_normal((1, 18)).astype(np.float32)
     for t in range(300):
-        noise = rng.standard_normal(6).astype(np.float32)
-        action = learner.act(obs, noise)
-        np.testing.assert_allclose(action, autograd.act(obs, noise), atol=TOL)
+        (action, env_action), (ref_action, ref_env_action) = learner.act(obs), autograd.act(obs)
+        assert action.dtype == ref_action.dtype and env_action.shape == ref_env_action.shape
+        np.testing.assert_allclose(env_action, ref_env_action, atol=TOL)
         next_obs = rng.standard_normal((1, 18)).astype(np.float32)
         reward, end = _reward(rng), t % 50 == 49
-        info = learner.update(obs, action, reward, next_obs, False, end)
-        ref_info = autograd.update(obs, action, reward, next_obs, False, end)
+        info = learner.update_and_act(obs, action, reward, next_obs, False, end, next_obs)
+        ref_info = autograd.update_and_act(obs, ref_action, reward, next_obs, False, end, next_obs)
         np.testing.assert_allclose(np.array(info), np.array(ref_info), rtol=1e-4, atol=TOL)
         obs = next_obs
     assert _max_diff(list(policy.parameters()), list(ref_policy.parameters())) <= TOL
+    (count, sums), (ref_count, ref_sums) = learner.pop_statistics(), autograd.pop_statistics()
+    assert count == ref_count == 300 and sums.keys() == ref_sums.keys()
+    for key, value in sums.items():
+        assert value == pytest.approx(ref_sums[key], rel=1e-4, abs=TOL), key
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -483,8 +483,7 @@ def _run_value(
     ref_net = copy.deepcopy(network)
     optimizer = optimizer_class([{"params": list(network.parameters()), "kappa": 2.0}], **optimizer_kwargs)
     ref_opt = optimizer_class([{"params": list(ref_net.parameters()), "kappa": 2.0}], **optimizer_kwargs)
-    learner, reason = make_fused_value_learner(network, optimizer, n_out, obs_shape)
-    assert isinstance(learner, FusedValueLearner), reason
+    learner = FusedValueLearner(network, optimizer, n_out, obs_shape)
     reference = ReferenceValue(ref_net, ref_opt)
     rng = np.random.default_rng(seed)
     obs = rng.standard_normal((1, *obs_shape)).astype(np.float32)
@@ -517,6 +516,8 @@ def _run_value(
         deltas.append(delta)
         scales.append(scale)
         obs = next_obs
+    count, sums = learner.pop_statistics()
+    assert count == n_steps and sums["step_scale"] == pytest.approx(sum(scales), rel=1e-4)
     params, ref_params = list(network.parameters()), list(ref_net.parameters())
     assert _max_diff(params, ref_params) <= TOL
     traces = _traces(optimizer, params)
@@ -562,11 +563,10 @@ def test_atari_q_matches_autograd() -> None:
 
 
 def test_value_matches_package_autograd_learner() -> None:
-    learners = pytest.importorskip("sb3_stream.common.learners")
     net = _minatar_q()
     ref_net = copy.deepcopy(net)
     optimizer = ObGD(net.parameters())
-    autograd = learners.AutogradValueLearner(ref_net, ObGD(ref_net.parameters()))
+    autograd = AutogradValueLearner(ref_net, ObGD(ref_net.parameters()))
     learner = FusedValueLearner(net, optimizer, 3)  # input shape inferred from the layers
     rng = np.random.default_rng(3)
     obs = rng.standard_normal((1, 4, 10, 10)).astype(np.float32)
@@ -610,41 +610,54 @@ def test_extra_group_parameters_only_decay() -> None:
 def test_stream_q_policy_network_is_supported() -> None:
     policies = pytest.importorskip("sb3_stream.stream_q.policies")
     policy = policies.MinAtarPolicy(spaces.Box(0, 1, (4, 10, 10), np.float32), spaces.Discrete(3), lambda _: 1.0)
-    learner, reason = make_fused_value_learner(policy.q_net, policy.optimizer, 3)
-    assert learner is not None, reason
+    learner, reason = make_value_learner(policy.q_net, policy.optimizer, 3, "fused")
+    assert isinstance(learner, FusedValueLearner) and reason.startswith("numba kernels")
     policy = policies.StreamQPolicy(spaces.Box(-1, 1, (4,), np.float32), spaces.Discrete(2), lambda _: 1.0)
-    learner, reason = make_fused_value_learner(policy.q_net, policy.optimizer, 2)
-    assert learner is not None, reason
+    learner, reason = make_value_learner(policy.q_net, policy.optimizer, 2, "auto")
+    assert isinstance(learner, FusedValueLearner), reason
 
 
 # ---------------------------------------------------------------------------------------------------------------
 # Unsupported models, divergence, optimizer state
 # ---------------------------------------------------------------------------------------------------------------
+def _refusal(build: Callable[[], Any]) -> str:
+    """The reason the fused backend gives for not running a model."""
+    with pytest.raises(UnsupportedNetwork) as err:
+        build()
+    return str(err.value)
+
+
 def test_unsupported_networks_are_reported() -> None:
     tanh = nn.Sequential(nn.Linear(4, 8), nn.Tanh(), nn.Linear(8, 2))
-    learner, reason = make_fused_value_learner(tanh, ObGD(tanh.parameters()), 2)
-    assert learner is None and "Tanh" in reason
-
+    assert "Tanh" in _refusal(lambda: FusedValueLearner(tanh, ObGD(tanh.parameters()), 2))
     net = _mlp(4, 2, (8,))
-    learner, reason = make_fused_value_learner(net, TraceAdam(net.parameters()), 2)
-    assert learner is None and "TraceAdam" in reason
-
+    assert "TraceAdam" in _refusal(lambda: FusedValueLearner(net, TraceAdam(net.parameters()), 2))
     double = _mlp(4, 2, (8,)).double()
-    learner, reason = make_fused_value_learner(double, ObGD(double.parameters()), 2)
-    assert learner is None and "float32" in reason
-
+    assert "float32" in _refusal(lambda: FusedValueLearner(double, ObGD(double.parameters()), 2))
     wrong_norm = nn.Sequential(nn.Conv2d(2, 3, 3), LayerNormLeakyReLU(1), nn.Flatten(), nn.Linear(3 * 3 * 3, 2))
-    learner, reason = make_fused_value_learner(wrong_norm, ObGD(wrong_norm.parameters()), 2, (2, 5, 5))
-    assert learner is None and "n_feature_dims" in reason
-
-    net = _mlp(4, 2, (8,))
-    learner, reason = make_fused_value_learner(net, ObGD(net.parameters()), 3)
-    assert learner is None and "expected (3,)" in reason
-
+    reason = _refusal(lambda: FusedValueLearner(wrong_norm, ObGD(wrong_norm.parameters()), 2, (2, 5, 5)))
+    assert "n_feature_dims" in reason
+    assert "expected (3,)" in _refusal(lambda: FusedValueLearner(net, ObGD(net.parameters()), 3))
     policy = _ac_policy(spaces.Discrete(3))
     policy.mlp_extractor.policy_net[1] = nn.Tanh()
-    learner, reason = make_fused_ac_learner(policy, policy.optimizer, GAMMA, TAU)
-    assert learner is None and "Tanh" in reason
+    assert "Tanh" in _refusal(lambda: _fused_ac(policy, False))
+
+
+def test_backend_choice() -> None:
+    """``auto`` falls back to autograd with the reason, ``fused`` raises it, ``autograd`` is as requested."""
+    tanh = nn.Sequential(nn.Linear(4, 8), nn.Tanh(), nn.Linear(8, 2))
+    learner, message = make_value_learner(tanh, ObGD(tanh.parameters()), 2, "auto")
+    assert isinstance(learner, AutogradValueLearner) and message.startswith("autograd (") and "Tanh" in message
+    with pytest.raises(ValueError, match=r"backend='fused' was requested.*Tanh"):
+        make_value_learner(tanh, ObGD(tanh.parameters()), 2, "fused")
+    with pytest.raises(ValueError, match="Invalid backend"):
+        make_value_learner(tanh, ObGD(tanh.parameters()), 2, "numba")
+    policy = _ac_policy(spaces.Discrete(3))
+    learner_ac, message = make_ac_learner(policy, GAMMA, TAU, _draws(False), "autograd")
+    assert isinstance(learner_ac, AutogradACLearner) and message == "requested"
+    policy.mlp_extractor.policy_net[1] = nn.Tanh()
+    learner_ac, message = make_ac_learner(policy, GAMMA, TAU, _draws(False), "auto")
+    assert isinstance(learner_ac, AutogradACLearner) and "Tanh" in message
 
 
 def test_module_order_mismatch_is_caught() -> None:
@@ -660,8 +673,7 @@ def test_module_order_mismatch_is_caught() -> None:
             return self.head(self.body(x))
 
     net = Reversed()
-    learner, reason = make_fused_value_learner(net, ObGD(net.parameters()), 8)
-    assert learner is None and "differs" in reason
+    assert "differs" in _refusal(lambda: FusedValueLearner(net, ObGD(net.parameters()), 8))
 
 
 def test_non_finite_updates_change_nothing() -> None:
@@ -683,16 +695,55 @@ def test_non_finite_updates_change_nothing() -> None:
     info = learner.update(obs, 0, 1e10, False, True)
     assert math.isfinite(info.delta) and not math.isfinite(info.trace_norm)
     assert _max_diff(before, snapshot()) == 0.0
+    assert learner.pop_statistics()[0] == 1  # only the successful update counts
 
     policy = _ac_policy(spaces.Box(-1, 1, (6,)))
-    learner_ac = FusedACLearner(policy, policy.optimizer, GAMMA, TAU)
+    learner_ac = _fused_ac(policy, True)
     obs = np.zeros((1, 18), np.float32)
-    action = learner_ac.act(obs, np.zeros(6, np.float32))
+    action, _ = learner_ac.act(obs)
     before = [p.clone() for p in policy.parameters()]
-    info_ac = learner_ac.update(obs, action, math.inf, obs, False, False)
+    info_ac = learner_ac.update_and_act(obs, action, math.inf, obs, False, False, obs)
     assert not math.isfinite(info_ac.delta)
     assert _max_diff(before, list(policy.parameters())) == 0.0
     assert all(float(z.abs().max()) == 0.0 for z in _traces(policy.optimizer, list(policy.parameters())))
+    assert learner_ac.pop_statistics()[0] == 0
+    # no action was prepared: the next act computes it (from the next draws)
+    reference = FusedACLearner(copy.deepcopy(policy), GAMMA, TAU, copy.deepcopy(learner_ac.draws))
+    np.testing.assert_array_equal(learner_ac.act(obs)[0], reference.act(obs)[0])
+
+
+def test_weight_bound_recomputation() -> None:
+    """
+    The bound of max|w| that the kernels check before writing is exact after a torch write to the weights, and a
+    step refused on a loose bound runs again with the exact one; a step that truly overflows is refused.
+    """
+    net = _mlp(4, 2, (16,))
+    optimizer = ObGD(net.parameters())
+    learner = FusedValueLearner(net, optimizer, 2)
+    obs = np.ones((1, 4), np.float32)
+    big = 2.0**38  # below SAFE_WEIGHT
+    with torch.no_grad():
+        net[-1].bias[0] = big
+    assert math.isfinite(learner.update(obs, 0, 1.0, False, False).trace_norm)
+    largest = max(float(p.detach().abs().max()) for p in net.parameters())
+    assert abs(largest - big) <= 1.0 and learner._info[I_C + N_WMAX] >= largest
+    with torch.no_grad():
+        net[-1].bias[0] = 0.0
+    learner._info[I_C + N_WMAX] = SAFE_WEIGHT  # a loose bound (as after many updates)
+    learner._exact_bounds = False
+    before = [p.detach().clone() for p in net.parameters()]
+    info = learner.update(obs, 1, 1.0, False, False)  # the torch write alone makes the bound exact again
+    assert math.isfinite(info.trace_norm) and _max_diff(before, list(net.parameters())) > 0
+    learner._info[I_C + N_WMAX] = SAFE_WEIGHT
+    learner._exact_bounds = False  # a loose bound without a torch write: refused, then run with the exact bound
+    assert math.isfinite(learner.update(obs, 1, 1.0, False, False).trace_norm)
+    assert learner._info[I_C + N_WMAX] < 100.0
+    with torch.no_grad():
+        net[-1].bias[1] = float(np.nextafter(np.float32(SAFE_WEIGHT), np.float32(np.inf)))  # beyond the limit
+    before = [p.detach().clone() for p in net.parameters()]
+    info = learner.update(obs, 1, 1.0, False, False)
+    assert math.isfinite(info.delta) and info.trace_norm == math.inf
+    assert _max_diff(before, list(net.parameters())) == 0.0
 
 
 def test_traces_live_in_the_optimizer_state() -> None:
@@ -723,16 +774,16 @@ def test_traces_live_in_the_optimizer_state() -> None:
 
 def test_forward_reuse_and_values_cache() -> None:
     policy = _ac_policy(spaces.Discrete(3))
-    learner = FusedACLearner(policy, policy.optimizer, GAMMA, TAU)
+    learner = _fused_ac(policy, False)
     reference = ReferenceAC(copy.deepcopy(policy), continuous=False)
     rng = np.random.default_rng(5)
     obs = rng.standard_normal((1, 18)).astype(np.float32)
     for t in range(20):
-        action = learner.act(obs, rng.random(1))
+        action, _ = learner.act(obs)
         next_obs = rng.standard_normal((1, 18)).astype(np.float32)
         # the update of an observation that act() has not seen runs the actor forward pass itself
         other = obs.copy() if t % 2 else obs
-        learner.update(other, action, 1.0, next_obs, False, False)
+        learner.update_and_act(other, action, 1.0, next_obs, False, False, next_obs.copy() if t % 3 else next_obs)
         reference.update(obs, action, 1.0, next_obs, False, False)
         obs = next_obs
     assert _max_diff(list(policy.parameters()), list(reference.policy.parameters())) <= TOL
@@ -747,6 +798,10 @@ def test_forward_reuse_and_values_cache() -> None:
     with torch.no_grad():
         np.testing.assert_allclose(learner_v.values(b), net(torch.as_tensor(b)).numpy()[0], atol=TOL)
     assert not np.allclose(learner_v.values(b), qb)
+    learner_v.values(a)
+    with torch.no_grad():  # a torch write invalidates the kept forward passes
+        net[-1].bias.add_(1.0)
+        np.testing.assert_allclose(learner_v.values(a), net(torch.as_tensor(a)).numpy()[0], atol=TOL)
 
 
 def test_backend_is_unavailable_without_numba(tmp_path: Path) -> None:
@@ -755,10 +810,11 @@ def test_backend_is_unavailable_without_numba(tmp_path: Path) -> None:
         "import torch\n"
         "from torch import nn\n"
         "from sb3_stream.common.optim import ObGD\n"
-        "from sb3_stream.fused.learners import fused_available, make_fused_value_learner\n"
+        "from sb3_stream.fused import fused_available\n"
+        "from sb3_stream.learners import AutogradValueLearner, make_value_learner\n"
         "net = nn.Sequential(nn.Linear(4, 2))\n"
-        "learner, reason = make_fused_value_learner(net, ObGD(net.parameters()), 2)\n"
-        "assert not fused_available() and learner is None and 'numba' in reason, reason\n"
+        "learner, reason = make_value_learner(net, ObGD(net.parameters()), 2, 'auto')\n"
+        "assert not fused_available() and isinstance(learner, AutogradValueLearner) and 'numba' in reason, reason\n"
         "print('ok')\n"
     )
     root = str(Path(__file__).resolve().parents[1])

@@ -893,7 +893,7 @@ def _zero_grad(net: np.ndarray) -> None:
     _fill(_ws(net, net[H_GRAD]), np.float32(0.0), net[H_SLOT])
 
 
-@_jit(f"void({_NET}, int64, int64)")
+@_jit(inline=True)
 def _linear_backward(net: np.ndarray, base: int, r: int) -> None:
     """``gin += Wᵀ d`` (when the input gradient is needed)."""
     if net[r + R_GIN]:
@@ -969,7 +969,7 @@ def _scale(lr: float, kappa: float, delta: float, norm: float) -> float:
     return 1.0 / bound if bound > 1.0 else 1.0
 
 
-@_jit(f"Tuple((int64, float64))({_NET}, float64[::1], int64, float64, float64, float64)")
+@_jit(inline=True)
 def _bounded_step(
     net: np.ndarray, info: np.ndarray, at: int, delta: float, bound: float, znorm: float
 ) -> tuple[int, float]:
@@ -991,7 +991,7 @@ def _bounded_step(
     return OK, coef
 
 
-@_jit(f"void({_NET}, float64[::1], int64, int64, float64, float64, boolean, boolean)")
+@_jit(inline=True)
 def _step(
     net: np.ndarray, info: np.ndarray, at: int, base: int, delta: float, coef: float, reset: bool, cut: bool
 ) -> None:
@@ -1000,7 +1000,7 @@ def _step(
     info[at + N_WMAX] += abs(coef) * info[at + N_BNORM]
 
 
-@_jit(f"void({_NET}, int64)")
+@_jit(inline=True)
 def _seed_output(net: np.ndarray, index: int) -> None:
     """The gradient region zeroed, then 1 for the output ``index``."""
     _zero_grad(net)
@@ -1013,7 +1013,7 @@ def _add_scale(stats: np.ndarray, scaled: int, total: int, scale: float) -> None
     stats[total] += scale
 
 
-@_jit("void(float64[::1], float64, float64)")
+@_jit(inline=True)
 def _add_update(stats: np.ndarray, delta: float, scale: float) -> None:
     """A successful update in the statistics sums (layout ``S_*``): its |δ| and the critic's (value net's) scale."""
     stats[S_COUNT] += 1.0

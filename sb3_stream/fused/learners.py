@@ -22,7 +22,7 @@ import math
 import operator
 import time
 from types import ModuleType
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar, cast
 
 import numpy as np
 import torch
@@ -30,7 +30,8 @@ import torch.nn.functional as F
 from gymnasium import spaces
 from torch import nn
 
-from sb3_stream.common.learner import ACLearner, ActionDraws, ACUpdateInfo, ValueLearner, ValueUpdateInfo
+from sb3_stream.common.learner import ACLearner, ActionDraws, ACUpdateInfo, Learner, ValueLearner, ValueUpdateInfo
+from sb3_stream.common.optim import StreamOptimizer
 from sb3_stream.common.utils import DivergenceError
 from sb3_stream.fused.layout import (
     BAD_DELTA,
@@ -67,6 +68,7 @@ if TYPE_CHECKING:
 VERIFY_TOLERANCE = 1e-5
 
 _F32 = np.dtype(np.float32)
+_empty = np.empty
 _VERSION = operator.attrgetter("_version")
 
 
@@ -225,14 +227,21 @@ class _Network:
         self.info, self.at = info, at
         #: torch's version counters of :attr:`params` at the last check (summed)
         self.version = -1
+        self.bind_statistics()
         try:
             self.set_hyperparameters()
         except KeyError as err:
             raise UnsupportedNetwork(f"the {what}'s optimizer parameter group has no {err}") from None
 
+    def bind_statistics(self) -> None:
+        """Follow the optimizer's lists of step statistics (made again when it is unpickled)."""
+        stream_optimizer = cast(StreamOptimizer, self.optimizer)
+        self.scales, self.norms = stream_optimizer.last_step_scale, stream_optimizer.last_trace_norm
+
     def bind(self) -> None:
         """Point the program at the optimizer state; compute the weight bound exactly."""
         self.program.bind(self.optimizer.state)
+        self.bind_statistics()
         self.reset_bound()
         self.version = _versions(self.params)
 
@@ -242,13 +251,13 @@ class _Network:
     def set_hyperparameters(self) -> None:
         self.program.set_hyperparameters(self.optimizer.param_groups[self.group])
 
-    def report(self) -> tuple[float, float]:
-        """The step's scale and bound norm, mirrored into the optimizer's ``last_step_scale`` / ``last_trace_norm``."""
-        scale, norm = float(self.info[self.at + N_SCALE]), float(self.info[self.at + N_BNORM])
-        scales = getattr(self.optimizer, "last_step_scale", None)
-        norms = getattr(self.optimizer, "last_trace_norm", None)
-        if scales is not None and norms is not None and self.group < min(len(scales), len(norms)):
-            scales[self.group], norms[self.group] = scale, norm
+    def report(self, info: list[float]) -> tuple[float, float]:
+        """
+        The step's scale and bound norm from the info values ``info``, mirrored into the optimizer's
+        ``last_step_scale`` / ``last_trace_norm`` of the group.
+        """
+        scale, norm = info[self.at + N_SCALE], info[self.at + N_BNORM]
+        self.scales[self.group], self.norms[self.group] = scale, norm
         return scale, norm
 
 
@@ -287,14 +296,16 @@ class _FusedLearner:
         (one sum of version counters per network: the bounds are recomputed and the forward passes kept are
         dropped) and the group hyperparameters.
         """
-        if self.optimizer.state is not self._state:
+        optimizer = self.optimizer
+        if optimizer.state is not self._state:
             self._bind()
+        groups = optimizer.param_groups
         written = False
         for network in self._networks:
-            version = _versions(network.params)
+            version = sum(map(_VERSION, network.params))
             if version != network.version:
                 network.version, written = version, True
-            network.set_hyperparameters()
+            network.program.set_hyperparameters(groups[network.group])
         if written:
             self._reset_bounds()
             self._forget_forward_passes()
@@ -304,7 +315,7 @@ class _FusedLearner:
             network.reset_bound()
         self._exact_bounds = True
 
-    def _run(self, kernel: Any, *args: Any) -> int:
+    def _run(self, kernel: Any, args: tuple[Any, ...]) -> int:
         """Run an update kernel; a step refused on a loose bound of ``max |w|`` runs again with the exact bounds."""
         status: int = kernel(*args)
         if status == BAD_WEIGHTS and not self._exact_bounds:
@@ -396,6 +407,7 @@ class FusedACLearner(_FusedLearner, ACLearner):
             if len(action_space.shape) != 1:
                 raise UnsupportedNetwork(f"Box action spaces must be 1-D, got shape {action_space.shape}")
             self._dist, self._action_dim = GAUSSIAN, int(action_space.shape[0])
+            self._env_action_shape = (1, self._action_dim)
             self._low = _as_input(action_space.low, self._action_dim)
             self._high = _as_input(action_space.high, self._action_dim)
         elif isinstance(action_space, spaces.Discrete):
@@ -482,7 +494,7 @@ class FusedACLearner(_FusedLearner, ACLearner):
             fused = [torch.softmax(torch.from_numpy(fused[0].copy()).double(), 0).numpy()]
         if any(e is None for e in expected):
             return
-        if not all(_close(f, e) for f, e in zip(fused, expected, strict=True)):
+        if not all(_close(f, cast(torch.Tensor, e)) for f, e in zip(fused, expected, strict=True)):
             raise UnsupportedNetwork("the policy's action distribution differs from the fused heads")
 
     def _input(self, obs: np.ndarray) -> np.ndarray:
@@ -496,12 +508,16 @@ class FusedACLearner(_FusedLearner, ACLearner):
     def _action_arrays(self) -> tuple[np.ndarray, np.ndarray]:
         """New arrays for a sampled action and its environment version (dummies for a softmax policy)."""
         if self._gaussian:
-            return np.empty(self._action_dim, dtype=np.float32), np.empty((1, self._action_dim), dtype=np.float32)
+            return _empty(self._action_dim, _F32), _empty(self._env_action_shape, _F32)
         return self._no_action, self._no_env_action
 
     def act(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         prepared = self._prepared
-        if prepared is not None and obs is self._act_obs and _versions(self._actor.params) == self._actor.version:
+        if (
+            prepared is not None
+            and obs is self._act_obs
+            and sum(map(_VERSION, self._actor.params)) == self._actor.version
+        ):
             action, env_action, index = prepared
         else:
             action, env_action = self._action_arrays()
@@ -546,18 +562,17 @@ class FusedACLearner(_FusedLearner, ACLearner):
             if not 0 <= action_i < self._action_dim:
                 raise ValueError(f"Invalid action {action!r} for {self._action_dim} actions")
         next_action, next_env_action = self._action_arrays()
-        status = self._run(
-            self._k.ac_update, self._actor.program.net, self._critic.program.net, x, x_next, x_act, action_f,
-            action_i, self._dist, self.gamma, self.entropy_coef, float(reward), 1 if terminated else 0,
-            1 if reset else 0, ready, self.draws.peek(), self._low, self._high, next_action, next_env_action,
-            self._info, self.stats,
-        )  # fmt: skip
-        info = self._info
-        delta, entropy = float(info[I_DELTA]), float(info[I_ENTROPY])
+        status = self._run(self._k.ac_update, (
+            self._actor.program.net, self._critic.program.net, x, x_next, x_act, action_f, action_i, self._dist,
+            self.gamma, self.entropy_coef, float(reward), 1 if terminated else 0, 1 if reset else 0, ready,
+            self.draws.peek(), self._low, self._high, next_action, next_env_action, self._info, self.stats,
+        ))  # fmt: skip
+        info = self._info.tolist()
+        delta, entropy = info[I_DELTA], info[I_ENTROPY]
         if status == BAD_DELTA:
             return tuple.__new__(ACUpdateInfo, (delta, entropy, math.nan, math.nan, math.nan))  # type: ignore[type-var]
-        scale_a, norm_a = self._actor.report()
-        scale_c, norm_c = self._critic.report()
+        scale_a, norm_a = self._actor.report(info)
+        scale_c, norm_c = self._critic.report(info)
         trace_norm = norm_a + norm_c
         if status != OK:
             if math.isfinite(trace_norm):
@@ -658,17 +673,17 @@ class FusedValueLearner(_FusedLearner, ValueLearner):
         slot = 0 if obs is slots[0] else (1 if obs is slots[1] else -1)
         self._slot_obs = [None, None]
         x = _as_input(obs, self._in_size)
-        status = self._run(
-            self._k.value_update, self._net.program.net, x, slot, index, float(target), 1 if cut_trace else 0,
-            1 if reset else 0, self._info, self.stats,
-        )  # fmt: skip
-        delta = float(self._info[I_DELTA])
+        status = self._run(self._k.value_update, (
+            self._net.program.net, x, slot, index, float(target), 1 if cut_trace else 0, 1 if reset else 0,
+            self._info, self.stats,
+        ))  # fmt: skip
+        info = self._info.tolist()
         if status == BAD_DELTA:
-            return ValueUpdateInfo(delta, math.nan, math.nan)
-        scale, norm = self._net.report()
+            return ValueUpdateInfo(info[I_DELTA], math.nan, math.nan)
+        scale, norm = self._net.report(info)
         if status != OK and math.isfinite(norm):
             norm = math.inf  # the bound overflowed: report the divergence
-        return ValueUpdateInfo(delta, scale, norm)
+        return ValueUpdateInfo(info[I_DELTA], scale, norm)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -722,8 +737,9 @@ def _input_shape(network: nn.Module, leaves: list[nn.Module], obs_shape: tuple[i
     raise UnsupportedNetwork("cannot infer the observation shape of the network: pass obs_shape")
 
 
-def fused_message(learner: FusedACLearner | FusedValueLearner) -> str:
-    """The message of the backend choice for a fused learner."""
-    if learner.compile_seconds > 0.0:
-        return f"numba kernels, compiled or loaded from cache in {learner.compile_seconds:.1f} s"
+def fused_message(learner: Learner) -> str:
+    """The message of the backend choice for a fused learner (with the kernels' compile time it caused)."""
+    seconds = float(getattr(learner, "compile_seconds", 0.0))
+    if seconds > 0.0:
+        return f"numba kernels, compiled or loaded from cache in {seconds:.1f} s"
     return "numba kernels"

@@ -8,6 +8,7 @@ exactly (:class:`StepGuard`).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any, ClassVar, cast
 
 import numpy as np
@@ -47,7 +48,7 @@ def all_finite(tensors: list[torch.Tensor]) -> bool:
         return math.isfinite(float(torch.stack([t.detach().sum() for t in tensors]).double().sum()))
 
 
-def _weights_version(params: list[torch.Tensor]) -> int:
+def _weights_version(params: Sequence[torch.Tensor]) -> int:
     """Sum of the parameters' in-place version counters: changes whenever torch modifies a weight."""
     return sum(p._version for p in params)
 
