@@ -37,73 +37,7 @@ from torch import nn
 
 from sb3_stream.common.layers import LayerNormLeakyReLU
 from sb3_stream.common.optim import TRACE_KEY, AdaptiveObGD, ObGD
-from sb3_stream.fused.layout import (
-    ADAPTIVE_OBGD,
-    CONV2D,
-    FREE,
-    H_CONST,
-    H_GRAD,
-    H_HP,
-    H_IN,
-    H_NIN,
-    H_NLAYERS,
-    H_NOUT,
-    H_NPARAMS,
-    H_OPT,
-    H_OUT,
-    H_PAR,
-    H_REC,
-    H_SLOT,
-    H_WS,
-    H_WSSIZE,
-    HEADER,
-    HP_BC,
-    HP_BETA2,
-    HP_DECAY,
-    HP_EPS,
-    HP_KAPPA,
-    HP_LR,
-    HP_SIZE,
-    LEAKY,
-    LINEAR,
-    LN_LEAKY,
-    N_SLOTS,
-    OBGD,
-    P_D,
-    P_N,
-    P_NIN,
-    P_NOUT,
-    P_STEP,
-    P_V,
-    P_W,
-    P_X,
-    P_XSLOT,
-    P_Z,
-    PARAM,
-    R_AUX,
-    R_B,
-    R_C,
-    R_CONST,
-    R_GIN,
-    R_H,
-    R_HO,
-    R_IN,
-    R_KH,
-    R_KIND,
-    R_KW,
-    R_NIN,
-    R_NOUT,
-    R_O,
-    R_OUT,
-    R_ROWS,
-    R_SCR,
-    R_SH,
-    R_SW,
-    R_W,
-    R_WI,
-    R_WO,
-    RECORD,
-)
+from sb3_stream.fused import layout
 
 
 class UnsupportedNetwork(ValueError):
@@ -186,15 +120,15 @@ class Layer:
         return [t for t in (self.weight, self.bias) if t is not None]
 
     def aux_size(self) -> int:
-        """Floats kept in the slot after the output for the backward pass (at ``R_AUX``)."""
+        """Floats kept in the slot after the output for the backward pass (at ``layout.R_AUX``)."""
         return 0
 
     def scratch_size(self, grad_in: bool) -> int:
-        """Floats of scratch shared by the slots (at ``R_SCR``); ``grad_in``: the input gradient is needed."""
+        """Floats of scratch shared by the slots (at ``layout.R_SCR``); ``grad_in``: the input gradient is needed."""
         return 0
 
     def constants(self) -> list[float]:
-        """The layer constants (at ``R_CONST``)."""
+        """The layer constants (at ``layout.R_CONST``)."""
         return []
 
     def fields(self) -> dict[int, int]:
@@ -210,7 +144,7 @@ class Layer:
 class LinearLayer(Layer):
     """``y = W x + b``: gradients ``d ⊗ x`` (weight) and ``[1] ⊗ d`` (bias) for the output gradient ``d``."""
 
-    kind: ClassVar[int] = LINEAR
+    kind: ClassVar[int] = layout.LINEAR
     modules: ClassVar[tuple[type[nn.Module], ...]] = (nn.Linear,)
 
     @classmethod
@@ -241,7 +175,7 @@ class Conv2dLayer(Layer):
     computed into its scratch, then followed by the gradient of the patches when the input gradient is needed.
     """
 
-    kind: ClassVar[int] = CONV2D
+    kind: ClassVar[int] = layout.CONV2D
     modules: ClassVar[tuple[type[nn.Module], ...]] = (nn.Conv2d,)
 
     stride: tuple[int, int] = (1, 1)
@@ -285,9 +219,10 @@ class Conv2dLayer(Layer):
         (c, h, w), (o, ho, wo) = self.in_shape, self.out_shape
         # patches as rows when they are longer than the number of output positions (long inner loops)
         rows = int(c * self.kernel[0] * self.kernel[1] >= ho * wo)
+        (kh, kw), (sh, sw) = self.kernel, self.stride
         return {
-            R_C: c, R_H: h, R_WI: w, R_O: o, R_HO: ho, R_WO: wo,
-            R_KH: self.kernel[0], R_KW: self.kernel[1], R_SH: self.stride[0], R_SW: self.stride[1], R_ROWS: rows,
+            layout.R_C: c, layout.R_H: h, layout.R_WI: w, layout.R_O: o, layout.R_HO: ho, layout.R_WO: wo,
+            layout.R_KH: kh, layout.R_KW: kw, layout.R_SH: sh, layout.R_SW: sw, layout.R_ROWS: rows,
         }  # fmt: skip
 
     def gradients(self, src: int, dst: int) -> list[Gradient]:
@@ -301,7 +236,7 @@ class Conv2dLayer(Layer):
 class LeakyLayer(Layer):
     """LeakyReLU (ReLU: slope 0); its constants are the slope and an unused ε."""
 
-    kind: ClassVar[int] = LEAKY
+    kind: ClassVar[int] = layout.LEAKY
     modules: ClassVar[tuple[type[nn.Module], ...]] = (nn.LeakyReLU, nn.ReLU)
 
     slope: float = 0.0
@@ -319,7 +254,7 @@ class LeakyLayer(Layer):
 class LayerNormLeakyLayer(LeakyLayer):
     """``leaky_relu(layer_norm(x))`` over all feature dims; keeps the normalized values and 1/σ in the slot."""
 
-    kind: ClassVar[int] = LN_LEAKY
+    kind: ClassVar[int] = layout.LN_LEAKY
     modules: ClassVar[tuple[type[nn.Module], ...]] = (LayerNormLeakyReLU,)
 
     @classmethod
@@ -396,11 +331,11 @@ def check_tensor(t: torch.Tensor, what: str) -> None:
 
 
 def optimizer_kind(optimizer: torch.optim.Optimizer) -> int:
-    """``OBGD`` or ``ADAPTIVE_OBGD`` for the optimizer's type; anything else is unsupported."""
+    """``layout.OBGD`` or ``layout.ADAPTIVE_OBGD`` for the optimizer's type; anything else is unsupported."""
     if type(optimizer) is ObGD:
-        return OBGD
+        return layout.OBGD
     if type(optimizer) is AdaptiveObGD:
-        return ADAPTIVE_OBGD
+        return layout.ADAPTIVE_OBGD
     raise UnsupportedNetwork(
         f"optimizer {type(optimizer).__name__} is not supported (the fused backend implements ObGD and AdaptiveObGD)"
     )
@@ -408,8 +343,8 @@ def optimizer_kind(optimizer: torch.optim.Optimizer) -> int:
 
 #: the group hyperparameters read by each optimizer kind, in the order of the hyperparameter block
 _HYPERPARAMETERS = {
-    OBGD: ("lr", "kappa", "gamma", "lamda"),
-    ADAPTIVE_OBGD: ("lr", "kappa", "gamma", "lamda", "beta2", "eps", "bias_correction"),
+    layout.OBGD: ("lr", "kappa", "gamma", "lamda"),
+    layout.ADAPTIVE_OBGD: ("lr", "kappa", "gamma", "lamda", "beta2", "eps", "bias_correction"),
 }
 
 
@@ -433,14 +368,14 @@ class _Builder:
         self.scratch_sizes: list[int] = []
 
     def _record(self, kind: int) -> list[int]:
-        rec = [0] * RECORD
-        rec[R_KIND] = kind
-        rec[R_W] = rec[R_B] = rec[R_CONST] = rec[R_SCR] = -1
+        rec = [0] * layout.RECORD
+        rec[layout.R_KIND] = kind
+        rec[layout.R_W] = rec[layout.R_B] = rec[layout.R_CONST] = rec[layout.R_SCR] = -1
         self.records.append(rec)
         return rec
 
     def _add_params(self, rec: list[int], params: list[torch.Tensor], grads: list[Gradient], scratch: int) -> None:
-        for slot_field, t, grad in zip((R_W, R_B), params, grads, strict=False):
+        for slot_field, t, grad in zip((layout.R_W, layout.R_B), params, grads, strict=False):
             rec[slot_field] = len(self.params)
             self.params.append(t)
             self.gradients.append((grad, scratch))
@@ -450,46 +385,52 @@ class _Builder:
         dst = self.offset
         self.offset += layer.n_out
         rec = self._record(layer.kind)
-        rec[R_IN], rec[R_OUT], rec[R_NIN], rec[R_NOUT] = src, dst, layer.n_in, layer.n_out
-        rec[R_GIN] = int(src != 0)
+        rec[layout.R_IN], rec[layout.R_OUT], rec[layout.R_NIN], rec[layout.R_NOUT] = src, dst, layer.n_in, layer.n_out
+        rec[layout.R_GIN] = int(src != 0)
         for index, value in layer.fields().items():
             rec[index] = value
         if layer.constants():
-            rec[R_CONST] = len(self.consts)  # made absolute by finish()
+            rec[layout.R_CONST] = len(self.consts)  # made absolute by finish()
             self.consts.extend(layer.constants())
-        scratch = layer.scratch_size(bool(rec[R_GIN]))
+        scratch = layer.scratch_size(bool(rec[layout.R_GIN]))
         if scratch:
-            rec[R_SCR] = len(self.scratch_sizes)  # made absolute by finish()
+            rec[layout.R_SCR] = len(self.scratch_sizes)  # made absolute by finish()
             self.scratch_sizes.append(scratch)
         if layer.aux_size():
-            rec[R_AUX] = self.offset
+            rec[layout.R_AUX] = self.offset
             self.offset += layer.aux_size()
-        self._add_params(rec, layer.parameters(), layer.gradients(src, dst), rec[R_SCR])
+        self._add_params(rec, layer.parameters(), layer.gradients(src, dst), rec[layout.R_SCR])
         return dst
 
     def add_free(self, t: torch.Tensor) -> None:
         """A parameter without gradient (its trace only decays): ``[0] ⊗ z``."""
-        self._add_params(self._record(FREE), [t], [Gradient(Factor(ZERO), Factor(TRACE), 1)], -1)
+        self._add_params(self._record(layout.FREE), [t], [Gradient(Factor(ZERO), Factor(TRACE), 1)], -1)
 
     def finish(self) -> tuple[np.ndarray, np.ndarray]:
         """The program array (without addresses) and the workspace."""
         slot = self.offset
-        grad_off = N_SLOTS * slot
+        grad_off = layout.N_SLOTS * slot
         const_off = grad_off + slot
         scratch_abs = np.cumsum([const_off + len(self.consts), *self.scratch_sizes]).tolist()
         for rec in self.records:
-            if rec[R_CONST] >= 0:
-                rec[R_CONST] += const_off
-            if rec[R_SCR] >= 0:
-                rec[R_SCR] = scratch_abs[rec[R_SCR]]
+            if rec[layout.R_CONST] >= 0:
+                rec[layout.R_CONST] += const_off
+            if rec[layout.R_SCR] >= 0:
+                rec[layout.R_SCR] = scratch_abs[rec[layout.R_SCR]]
         workspace = np.zeros(max(scratch_abs[-1], 1), dtype=np.float32)
         workspace[const_off : const_off + len(self.consts)] = np.asarray(self.consts, dtype=np.float32)
         n_rec = len(self.records)
-        net = np.zeros(HEADER + RECORD * n_rec + PARAM * len(self.params), dtype=np.int64)
-        net[[H_NLAYERS, H_NPARAMS, H_SLOT, H_GRAD]] = n_rec, len(self.params), slot, grad_off
-        net[[H_IN, H_NIN]] = 0, self.in_size
-        net[[H_REC, H_PAR, H_CONST]] = HEADER, HEADER + RECORD * n_rec, const_off
-        net[HEADER : HEADER + RECORD * n_rec] = np.asarray(self.records, dtype=np.int64).reshape(-1)
+        records = np.asarray(self.records, dtype=np.int64).reshape(-1)
+        par = layout.HEADER + records.size
+        net = np.zeros(par + layout.PARAM * len(self.params), dtype=np.int64)
+        header = {
+            layout.H_NLAYERS: n_rec, layout.H_NPARAMS: len(self.params), layout.H_SLOT: slot, layout.H_GRAD: grad_off,
+            layout.H_IN: 0, layout.H_NIN: self.in_size, layout.H_REC: layout.HEADER, layout.H_PAR: par,
+            layout.H_CONST: const_off,
+        }  # fmt: skip
+        for index, value in header.items():
+            net[index] = value
+        net[layout.HEADER : par] = records
         resolve: dict[int, Callable[[int, int], int]] = {
             SLOT: lambda off, _: off,
             GRAD: lambda off, _: grad_off + off,
@@ -499,14 +440,14 @@ class _Builder:
             TRACE: lambda off, _: -1,
         }
         for i, (t, (grad, scratch)) in enumerate(zip(self.params, self.gradients, strict=True)):
-            row = net[H_PAR] + PARAM * i
+            row = par + layout.PARAM * i
             assert grad.d.region not in (SLOT, TRACE), "d must be an absolute workspace region"
-            net[row + P_N] = t.numel()
-            net[row + P_D] = resolve[grad.d.region](grad.d.offset, scratch)
-            net[row + P_X] = resolve[grad.x.region](grad.x.offset, scratch)
-            net[row + P_XSLOT] = int(grad.x.region == SLOT)
-            net[row + P_NOUT] = grad.n_out
-            net[row + P_NIN] = t.numel() // grad.n_out
+            net[row + layout.P_N] = t.numel()
+            net[row + layout.P_D] = resolve[grad.d.region](grad.d.offset, scratch)
+            net[row + layout.P_X] = resolve[grad.x.region](grad.x.offset, scratch)
+            net[row + layout.P_XSLOT] = int(grad.x.region == SLOT)
+            net[row + layout.P_NOUT] = grad.n_out
+            net[row + layout.P_NIN] = t.numel() // grad.n_out
         return net, workspace
 
 
@@ -527,10 +468,10 @@ class Program:
     out_size: int
     out_offset: int
     slot_size: int
-    #: optimizer kind of the parameter group (``OBGD`` / ``ADAPTIVE_OBGD``)
+    #: optimizer kind of the parameter group (``layout.OBGD`` / ``layout.ADAPTIVE_OBGD``)
     optimizer: int
     #: the hyperparameter block (layout ``HP_*``), addressed from the header
-    hp: np.ndarray = field(default_factory=lambda: np.zeros(HP_SIZE, dtype=np.float64))
+    hp: np.ndarray = field(default_factory=lambda: np.zeros(layout.HP_SIZE, dtype=np.float64))
     tensors: list[torch.Tensor] = field(default_factory=list)
     _read_hp: Callable[[dict[str, Any]], tuple[Any, ...]] = field(init=False, repr=False)
     _hp_values: tuple[Any, ...] | None = field(default=None, init=False, repr=False)
@@ -554,15 +495,17 @@ class Program:
         if heads:
             out_offset, out_size = builder.offset, sum(head.n_out for head in heads)
             for head in heads:
-                if head.kind != LINEAR:
+                if head.kind != layout.LINEAR:
                     raise UnsupportedNetwork("network heads must be linear layers")
                 builder.add(head, src)
         for t in extra_params:
             builder.add_free(t)
         net, workspace = builder.finish()
-        net[[H_OUT, H_NOUT, H_OPT]] = out_offset, out_size, optimizer
-        program = cls(net, workspace, builder.params, in_size, out_size, out_offset, int(net[H_SLOT]), optimizer)
-        net[H_WS], net[H_WSSIZE], net[H_HP] = workspace.ctypes.data, workspace.size, program.hp.ctypes.data
+        net[[layout.H_OUT, layout.H_NOUT, layout.H_OPT]] = out_offset, out_size, optimizer
+        program = cls(net, workspace, builder.params, in_size, out_size, out_offset, int(net[layout.H_SLOT]), optimizer)
+        net[layout.H_WS] = workspace.ctypes.data
+        net[layout.H_WSSIZE] = workspace.size
+        net[layout.H_HP] = program.hp.ctypes.data
         program._read_hp = operator.itemgetter(*_HYPERPARAMETERS[optimizer])
         return program
 
@@ -572,34 +515,41 @@ class Program:
         creating zero traces (and Adaptive ObGD moments and step counters) where absent, as the optimizers do on
         their first step.
         """
-        tensors: list[torch.Tensor] = []
+        self.tensors = []
         for i, p in enumerate(self.params):
-            row = int(self.net[H_PAR]) + PARAM * i
             check_tensor(p, "a parameter")
             entries = state[p]
-            keys = [TRACE_KEY] + (["second_moment"] if self.optimizer == ADAPTIVE_OBGD else [])
-            for key, index in zip(keys, (P_Z, P_V), strict=False):
-                if key not in entries:
-                    entries[key] = torch.zeros_like(p, memory_format=torch.preserve_format)
-                t = entries[key]
-                check_tensor(t, f"an optimizer state tensor ({key})")
-                if t.shape != p.shape:
-                    raise UnsupportedNetwork(f"{key} of shape {tuple(t.shape)}, parameter of shape {tuple(p.shape)}")
-                self.net[row + index] = t.data_ptr()
-                tensors.append(t)
-            self.net[row + P_W] = p.data_ptr()
-            self.net[row + P_STEP] = self._bind_step(entries) if self.optimizer == ADAPTIVE_OBGD else 0
-            tensors += [p, *([entries["step"]] if self.optimizer == ADAPTIVE_OBGD else [])]
-        self.tensors = tensors
+            addresses = {layout.P_W: self._keep(p), layout.P_Z: self._state_tensor(entries, TRACE_KEY, p)}
+            if self.optimizer == layout.ADAPTIVE_OBGD:
+                addresses[layout.P_V] = self._state_tensor(entries, "second_moment", p)
+                addresses[layout.P_STEP] = self._step_counter(entries)
+            row = int(self.net[layout.H_PAR]) + layout.PARAM * i
+            for index, address in addresses.items():
+                self.net[row + index] = address
 
-    @staticmethod
-    def _bind_step(entries: dict[str, Any]) -> int:
+    def _keep(self, t: torch.Tensor) -> int:
+        """The address of ``t``, which the program keeps alive."""
+        self.tensors.append(t)
+        return int(t.data_ptr())
+
+    def _state_tensor(self, entries: dict[str, Any], key: str, p: torch.Tensor) -> int:
+        """The address of the state tensor ``key`` of parameter ``p`` (zeros where absent)."""
+        if key not in entries:
+            entries[key] = torch.zeros_like(p, memory_format=torch.preserve_format)
+        t = entries[key]
+        check_tensor(t, f"an optimizer state tensor ({key})")
+        if t.shape != p.shape:
+            raise UnsupportedNetwork(f"{key} of shape {tuple(t.shape)} for a parameter of shape {tuple(p.shape)}")
+        return self._keep(t)
+
+    def _step_counter(self, entries: dict[str, Any]) -> int:
+        """The address of an Adaptive ObGD step counter (0 where absent)."""
         if "step" not in entries:
             entries["step"] = torch.zeros((), dtype=torch.float64)
         s = entries["step"]
         if not (torch.is_tensor(s) and s.dtype == torch.float64 and s.numel() == 1 and s.device.type == "cpu"):
             raise UnsupportedNetwork("Adaptive ObGD step counters must be one-element float64 CPU tensors")
-        return int(s.data_ptr())
+        return self._keep(s)
 
     def set_hyperparameters(self, group: dict[str, Any]) -> None:
         """
@@ -611,15 +561,17 @@ class Program:
         values = self._read_hp(group)
         if values == self._hp_values:
             return
+        lr, kappa, gamma, lamda, *adaptive = values
         hp = self.hp
-        hp[HP_LR], hp[HP_KAPPA], hp[HP_DECAY] = float(values[0]), float(values[1]), float(values[2] * values[3])
-        if self.optimizer == ADAPTIVE_OBGD:
-            hp[HP_BETA2], hp[HP_EPS], hp[HP_BC] = float(values[4]), float(values[5]), 1.0 if values[6] else 0.0
+        hp[layout.HP_LR] = float(lr)
+        hp[layout.HP_KAPPA] = float(kappa)
+        hp[layout.HP_DECAY] = float(gamma * lamda)
+        if adaptive:
+            beta2, eps, bias_correction = adaptive
+            hp[layout.HP_BETA2] = float(beta2)
+            hp[layout.HP_EPS] = float(eps)
+            hp[layout.HP_BC] = 1.0 if bias_correction else 0.0
         self._hp_values = values
-
-    def slot_view(self, slot: int) -> np.ndarray:
-        """The activation slot ``slot`` of the workspace (a view)."""
-        return self.workspace[slot * self.slot_size : (slot + 1) * self.slot_size]
 
     def output(self, slot: int) -> np.ndarray:
         """The network output stored in activation slot ``slot`` (a view)."""

@@ -16,20 +16,7 @@ import torch
 from gymnasium import spaces
 from torch import nn
 
-from sb3_stream.common.learner import (
-    S_ABS_DELTA,
-    S_COUNT,
-    S_ENTROPY,
-    S_SCALE_A,
-    S_SCALE_C,
-    S_SCALED_A,
-    S_SCALED_C,
-    ACLearner,
-    ActionDraws,
-    ACUpdateInfo,
-    ValueLearner,
-    ValueUpdateInfo,
-)
+from sb3_stream.common.learner import S_COUNT, ACLearner, ActionDraws, ACUpdateInfo, ValueLearner, ValueUpdateInfo
 from sb3_stream.common.optim import StreamOptimizer
 from sb3_stream.common.utils import DivergenceError
 
@@ -51,6 +38,14 @@ def all_finite(tensors: list[torch.Tensor]) -> bool:
 def _weights_version(params: Sequence[torch.Tensor]) -> int:
     """Sum of the parameters' in-place version counters: changes whenever torch modifies a weight."""
     return sum(p._version for p in params)
+
+
+def _add_statistics(learner: ACLearner | ValueLearner, **values: float) -> None:
+    """One successful update in ``learner.stats``: its count and the values of its statistics, by name."""
+    stats, columns = learner.stats, learner.statistics
+    stats[S_COUNT] += 1.0
+    for name, value in values.items():
+        stats[columns[name]] += value
 
 
 def _not_finite_action(action: object) -> DivergenceError:
@@ -235,18 +230,17 @@ class AutogradACLearner(ACLearner):
         if not (math.isfinite(trace_norm) and self._guard.finite() and self._outputs_finite(next_act_obs)):
             self._guard.restore()  # a non-finite weight, trace or output: nothing of this step remains
             return ACUpdateInfo(delta, entropy_value, math.nan, math.nan, math.inf)
-        self._add_statistics(delta, entropy_value, scales[0], scales[1])
-        return ACUpdateInfo(delta, entropy_value, scales[0], scales[1], trace_norm)
-
-    def _add_statistics(self, delta: float, entropy: float, scale_a: float, scale_c: float) -> None:
-        stats = self.stats
-        stats[S_COUNT] += 1.0
-        stats[S_ABS_DELTA] += abs(delta)
-        stats[S_ENTROPY] += entropy
-        stats[S_SCALED_A] += float(scale_a < 1.0)
-        stats[S_SCALE_A] += scale_a
-        stats[S_SCALED_C] += float(scale_c < 1.0)
-        stats[S_SCALE_C] += scale_c
+        scale_a, scale_c = scales[0], scales[1]
+        _add_statistics(
+            self,
+            abs_td_error=abs(delta),
+            entropy=entropy_value,
+            actor_scaled_fraction=float(scale_a < 1.0),
+            actor_step_scale=scale_a,
+            critic_scaled_fraction=float(scale_c < 1.0),
+            critic_step_scale=scale_c,
+        )
+        return ACUpdateInfo(delta, entropy_value, scale_a, scale_c, trace_norm)
 
     def undo_last_update(self) -> bool:
         self._checked = None
@@ -342,11 +336,7 @@ class AutogradValueLearner(ValueLearner):
         if not (math.isfinite(trace_norm) and self._guard.finite()):
             self._guard.restore()  # the result is not finite: nothing of this step remains
             return ValueUpdateInfo(delta, math.nan, math.inf)
-        stats = self.stats
-        stats[S_COUNT] += 1.0
-        stats[S_ABS_DELTA] += abs(delta)
-        stats[S_SCALED_C] += float(scale < 1.0)
-        stats[S_SCALE_C] += scale
+        _add_statistics(self, abs_td_error=abs(delta), scaled_fraction=float(scale < 1.0), step_scale=scale)
         return ValueUpdateInfo(delta, scale, trace_norm)
 
     def undo_last_update(self) -> bool:
