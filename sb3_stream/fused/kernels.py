@@ -1250,7 +1250,8 @@ def value_update(
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# numba's cache is keyed on this file: kernels compiled with another layout.py are compiled again
+# numba's cache is keyed on this file: kernels loaded from a cache made with another layout.py are compiled again
+# (numba keys the recompiled entries by argument types, so the next process compiles once more, then loads them)
 # ---------------------------------------------------------------------------------------------------------------
 @_jit("int64()")
 def compiled_layout_stamp() -> int:

@@ -227,21 +227,14 @@ class _Network:
         self.info, self.at = info, at
         #: torch's version counters of :attr:`params` at the last check (summed)
         self.version = -1
-        self.bind_statistics()
         try:
             self.set_hyperparameters()
         except KeyError as err:
             raise UnsupportedNetwork(f"the {what}'s optimizer parameter group has no {err}") from None
 
-    def bind_statistics(self) -> None:
-        """Follow the optimizer's lists of step statistics (made again when it is unpickled)."""
-        stream_optimizer = cast(StreamOptimizer, self.optimizer)
-        self.scales, self.norms = stream_optimizer.last_step_scale, stream_optimizer.last_trace_norm
-
     def bind(self) -> None:
         """Point the program at the optimizer state; compute the weight bound exactly."""
         self.program.bind(self.optimizer.state)
-        self.bind_statistics()
         self.reset_bound()
         self.version = _versions(self.params)
 
@@ -257,7 +250,8 @@ class _Network:
         ``last_step_scale`` / ``last_trace_norm`` of the group.
         """
         scale, norm = info[self.at + N_SCALE], info[self.at + N_BNORM]
-        self.scales[self.group], self.norms[self.group] = scale, norm
+        optimizer = cast(StreamOptimizer, self.optimizer)
+        optimizer.last_step_scale[self.group], optimizer.last_trace_norm[self.group] = scale, norm
         return scale, norm
 
 
@@ -325,9 +319,11 @@ class _FusedLearner:
             self._exact_bounds = False
         return status
 
-    def _verify_inputs(self, shape: tuple[int, ...], seed: int = 12345) -> list[np.ndarray]:
-        rng = np.random.default_rng(seed)
-        return [rng.standard_normal((1, *shape)).astype(np.float32) for _ in range(2)]
+
+def _verify_inputs(shape: tuple[int, ...], seed: int = 12345) -> list[np.ndarray]:
+    """The random observations of the construction-time check of the fused forward passes."""
+    rng = np.random.default_rng(seed)
+    return [rng.standard_normal((1, *shape)).astype(np.float32) for _ in range(2)]
 
 
 def _close(fused: np.ndarray, reference: torch.Tensor) -> bool:
@@ -453,7 +449,7 @@ class FusedACLearner(_FusedLearner, ACLearner):
         k, policy = self._k, self.policy
         out_a = np.zeros(self._actor.program.out_size, dtype=np.float32)
         out_c = np.zeros(1, dtype=np.float32)
-        for obs in self._verify_inputs(self._obs_shape):
+        for obs in _verify_inputs(self._obs_shape):
             k.net_forward(self._actor.program.net, 1, obs.reshape(-1), out_a)
             k.net_forward(self._critic.program.net, 1, obs.reshape(-1), out_c)
             with torch.no_grad():
@@ -525,15 +521,15 @@ class FusedACLearner(_FusedLearner, ACLearner):
             index = self._k.ac_act(net, x, self.draws.peek(), self._dist, action, self._low, self._high, env_action)
             self._act_obs = obs
         self._prepared = None
-        self.draws.advance()
-        if not self._gaussian:
-            choice = np.array(index, dtype=np.int64)
-            return choice, choice[None]
-        if index < 0:
+        if self._gaussian and index < 0:
             raise DivergenceError(
                 f"the policy's action is not finite ({action!r}); the last update left weights whose outputs are "
                 "NaN / Inf"
             )
+        self.draws.advance()
+        if not self._gaussian:
+            choice = np.array(index, dtype=np.int64)
+            return choice, choice[None]
         self._last_action = action
         return action, env_action
 
@@ -641,7 +637,7 @@ class FusedValueLearner(_FusedLearner, ValueLearner):
 
     def _verify(self) -> None:
         out = np.zeros(self.n_outputs, dtype=np.float32)
-        for obs in self._verify_inputs(self._obs_shape):
+        for obs in _verify_inputs(self._obs_shape):
             self._k.net_forward(self._net.program.net, 0, obs.reshape(-1), out)
             try:
                 with torch.no_grad():

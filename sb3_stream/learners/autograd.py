@@ -176,16 +176,16 @@ class AutogradACLearner(ACLearner):
 
     @torch.no_grad()
     def act(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        dist = self._distribution(obs)
-        noise = self.draws.peek()
-        self.draws.advance()
+        dist, noise = self._distribution(obs), self.draws.peek()
         if self.continuous:
             action = (dist.mean[0] + dist.stddev[0] * torch.as_tensor(noise, dtype=dist.mean.dtype)).cpu().numpy()
             if not math.isfinite(float(action.sum())):
                 raise _not_finite_action(action)
+            self.draws.advance()
             return action, np.minimum(np.maximum(action, self._low), self._high)[None]
         cdf = dist.probs[0].cumsum(0)
         index = int(torch.searchsorted(cdf, torch.tensor([float(noise[0])], dtype=cdf.dtype), right=True))
+        self.draws.advance()
         choice = np.array(min(index, cdf.numel() - 1), dtype=np.int64)
         return choice, choice[None]
 
