@@ -746,6 +746,25 @@ def test_weight_bound_recomputation() -> None:
     assert _max_diff(before, list(net.parameters())) == 0.0
 
 
+def test_autograd_undo_restores_weights_state_and_statistics() -> None:
+    net = _mlp(4, 2, (16,))
+    optimizer = ObGD(net.parameters())
+    learner = AutogradValueLearner(net, optimizer)
+    obs = np.ones((1, 4), np.float32)
+    assert not learner.undo_last_update()  # nothing to undo
+    learner.update(obs, 0, 1.0, False, False)
+    before = [t.detach().clone() for t in [*net.parameters(), *_traces(optimizer, list(net.parameters()))]]
+    stats = learner.stats.copy()
+    learner.update(obs, 1, 3.0, False, False)
+    assert learner.undo_last_update() and not learner.undo_last_update()
+    after = [*net.parameters(), *_traces(optimizer, list(net.parameters()))]
+    assert _max_diff(before, after) == 0.0
+    np.testing.assert_array_equal(learner.stats, stats)
+    learner.update(obs, 1, 3.0, False, False)
+    assert learner.pop_statistics()[0] == 2
+    assert learner.undo_last_update() and learner.stats[S_COUNT] == 0.0  # already logged: the sums stay popped
+
+
 def test_traces_live_in_the_optimizer_state() -> None:
     net = _minatar_q()
     optimizer = ObGD(net.parameters())

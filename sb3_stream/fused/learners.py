@@ -239,9 +239,11 @@ class _Network:
         self.version = _versions(self.params)
 
     def reset_bound(self) -> None:
+        """The bound of ``max |w|`` computed exactly."""
         self.info[self.at + N_WMAX] = _max_abs(self.params)
 
     def set_hyperparameters(self) -> None:
+        """The program's hyperparameter block from the optimizer group (rewritten only when it changed)."""
         self.program.set_hyperparameters(self.optimizer.param_groups[self.group])
 
     def report(self, info: list[float]) -> tuple[float, float]:
@@ -282,6 +284,7 @@ class _FusedLearner:
         self._forget_forward_passes()
 
     def _forget_forward_passes(self) -> None:
+        """Drop the forward passes kept for later calls (the weights changed)."""
         raise NotImplementedError
 
     def _sync(self) -> None:

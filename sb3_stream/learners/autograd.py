@@ -98,6 +98,7 @@ class StepGuard:
         self.saved = True
 
     def finite(self) -> bool:
+        """Whether the weights and the optimizer state are finite."""
         return all_finite(self._tensors()[0])
 
     @torch.no_grad()
