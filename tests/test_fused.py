@@ -309,6 +309,16 @@ def test_ac_action_clipping_and_non_finite_actions() -> None:
         learner.act(x[None])
     with pytest.raises(DivergenceError, match="action is not finite"):
         AutogradACLearner(policy, GAMMA, TAU, _draws(True)).act(x[None])
+    # softmax: non-finite probabilities
+    policy = _ac_policy(spaces.Discrete(3))
+    learner = _fused_ac(policy, False)
+    with torch.no_grad():
+        policy.action_net.bias[1] = float("nan")
+    for acting in (learner, AutogradACLearner(policy, GAMMA, TAU, _draws(False))):
+        draws = acting.draws.peek().copy()
+        with pytest.raises(DivergenceError, match="action is not finite"):
+            acting.act(x[None])
+        np.testing.assert_array_equal(acting.draws.peek(), draws)  # a refused action consumes no draws
 
 
 AC_CASES = [

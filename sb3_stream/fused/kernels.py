@@ -1047,7 +1047,8 @@ def ac_sample(
     An action from the standard draws and the actor outputs already in slot 0. Gaussian: ``A = μ + σ·ε``
     with the draws rounded to float32, written to ``action``, and ``A`` clipped to ``[low, high]`` written to
     ``env_action`` (shape ``(1, n)``; NaN stays NaN); returns 0, or -1 when ``A`` is not finite. Softmax: the
-    returned index (smallest ``a`` with ``noise[0] < Σ_{b≤a} p_b``, clipped to ``n − 1``).
+    returned index (smallest ``a`` with ``noise[0] < Σ_{b≤a} p_b``, clipped to ``n − 1``), or -1 when the
+    probabilities are not finite.
     """
     n = anet[H_NOUT]
     out = _f32(_ws(anet, anet[H_OUT]), n)
@@ -1070,6 +1071,8 @@ def ac_sample(
     s = 0.0
     for i in range(n):
         s += math.exp(out[i] - m)
+    if not math.isfinite(s):
+        return -1
     u = noise[0]
     c = 0.0
     for i in range(n):

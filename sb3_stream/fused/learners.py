@@ -217,6 +217,8 @@ class _Network:
         params = network_parameters(trunk + heads)
         _check_params(params, what)
         self.optimizer = optimizer
+        #: the optimizer's step statistics (``last_step_scale``, ``last_trace_norm``), which the learner fills
+        self.stream_optimizer = cast(StreamOptimizer, optimizer)
         self.group = _find_group(optimizer, params, what)
         ids = {id(p) for p in params}
         extra = [p for p in optimizer.param_groups[self.group]["params"] if id(p) not in ids]
@@ -252,8 +254,8 @@ class _Network:
         ``last_step_scale`` / ``last_trace_norm`` of the group.
         """
         scale, norm = info[self.at + N_SCALE], info[self.at + N_BNORM]
-        optimizer = cast(StreamOptimizer, self.optimizer)
-        optimizer.last_step_scale[self.group], optimizer.last_trace_norm[self.group] = scale, norm
+        optimizer, group = self.stream_optimizer, self.group
+        optimizer.last_step_scale[group], optimizer.last_trace_norm[group] = scale, norm
         return scale, norm
 
 
@@ -524,9 +526,10 @@ class FusedACLearner(_FusedLearner, ACLearner):
             index = self._k.ac_act(net, x, self.draws.peek(), self._dist, action, self._low, self._high, env_action)
             self._act_obs = obs
         self._prepared = None
-        if self._gaussian and index < 0:
+        if index < 0:
+            detail = repr(action) if self._gaussian else "probabilities not finite"
             raise DivergenceError(
-                f"the policy's action is not finite ({action!r}); the last update left weights whose outputs are "
+                f"the policy's action is not finite ({detail}); the last update left weights whose outputs are "
                 "NaN / Inf"
             )
         self.draws.advance()
