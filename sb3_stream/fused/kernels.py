@@ -893,7 +893,7 @@ def _zero_grad(net: np.ndarray) -> None:
     _fill(_ws(net, net[H_GRAD]), np.float32(0.0), net[H_SLOT])
 
 
-@_jit(f"void({_NET}, int64, int64)")
+@_jit(inline=True)
 def _linear_backward(net: np.ndarray, base: int, r: int) -> None:
     """``gin += Wᵀ d`` (when the input gradient is needed)."""
     if net[r + R_GIN]:
@@ -969,7 +969,7 @@ def _scale(lr: float, kappa: float, delta: float, norm: float) -> float:
     return 1.0 / bound if bound > 1.0 else 1.0
 
 
-@_jit(f"Tuple((int64, float64))({_NET}, float64[::1], int64, float64, float64, float64)")
+@_jit(inline=True)
 def _bounded_step(
     net: np.ndarray, info: np.ndarray, at: int, delta: float, bound: float, znorm: float
 ) -> tuple[int, float]:
@@ -991,7 +991,7 @@ def _bounded_step(
     return OK, coef
 
 
-@_jit(f"void({_NET}, float64[::1], int64, int64, float64, float64, boolean, boolean)")
+@_jit(inline=True)
 def _step(
     net: np.ndarray, info: np.ndarray, at: int, base: int, delta: float, coef: float, reset: bool, cut: bool
 ) -> None:
@@ -1000,7 +1000,7 @@ def _step(
     info[at + N_WMAX] += abs(coef) * info[at + N_BNORM]
 
 
-@_jit(f"void({_NET}, int64)")
+@_jit(inline=True)
 def _seed_output(net: np.ndarray, index: int) -> None:
     """The gradient region zeroed, then 1 for the output ``index``."""
     _zero_grad(net)
@@ -1013,7 +1013,7 @@ def _add_scale(stats: np.ndarray, scaled: int, total: int, scale: float) -> None
     stats[total] += scale
 
 
-@_jit("void(float64[::1], float64, float64)")
+@_jit(inline=True)
 def _add_update(stats: np.ndarray, delta: float, scale: float) -> None:
     """A successful update in the statistics sums (layout ``S_*``): its |δ| and the critic's (value net's) scale."""
     stats[S_COUNT] += 1.0
@@ -1047,7 +1047,8 @@ def ac_sample(
     An action from the standard draws and the actor outputs already in slot 0. Gaussian: ``A = μ + σ·ε``
     with the draws rounded to float32, written to ``action``, and ``A`` clipped to ``[low, high]`` written to
     ``env_action`` (shape ``(1, n)``; NaN stays NaN); returns 0, or -1 when ``A`` is not finite. Softmax: the
-    returned index (smallest ``a`` with ``noise[0] < Σ_{b≤a} p_b``, clipped to ``n − 1``).
+    returned index (smallest ``a`` with ``noise[0] < Σ_{b≤a} p_b``, clipped to ``n − 1``), or -1 when the
+    probabilities are not finite.
     """
     n = anet[H_NOUT]
     out = _f32(_ws(anet, anet[H_OUT]), n)
@@ -1070,6 +1071,8 @@ def ac_sample(
     s = 0.0
     for i in range(n):
         s += math.exp(out[i] - m)
+    if not math.isfinite(s):
+        return -1
     u = noise[0]
     c = 0.0
     for i in range(n):
@@ -1250,7 +1253,8 @@ def value_update(
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# numba's cache is keyed on this file: kernels compiled with another layout.py are compiled again
+# numba's cache is keyed on this file: kernels loaded from a cache made with another layout.py are compiled again
+# (numba keys the recompiled entries by argument types, so the next process compiles once more, then loads them)
 # ---------------------------------------------------------------------------------------------------------------
 @_jit("int64()")
 def compiled_layout_stamp() -> int:

@@ -22,7 +22,7 @@ import math
 import operator
 import time
 from types import ModuleType
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar, cast
 
 import numpy as np
 import torch
@@ -30,7 +30,8 @@ import torch.nn.functional as F
 from gymnasium import spaces
 from torch import nn
 
-from sb3_stream.common.learner import ACLearner, ActionDraws, ACUpdateInfo, ValueLearner, ValueUpdateInfo
+from sb3_stream.common.learner import ACLearner, ActionDraws, ACUpdateInfo, Learner, ValueLearner, ValueUpdateInfo
+from sb3_stream.common.optim import StreamOptimizer
 from sb3_stream.common.utils import DivergenceError
 from sb3_stream.fused.layout import (
     BAD_DELTA,
@@ -67,6 +68,7 @@ if TYPE_CHECKING:
 VERIFY_TOLERANCE = 1e-5
 
 _F32 = np.dtype(np.float32)
+_empty = np.empty
 _VERSION = operator.attrgetter("_version")
 
 
@@ -215,6 +217,8 @@ class _Network:
         params = network_parameters(trunk + heads)
         _check_params(params, what)
         self.optimizer = optimizer
+        #: the optimizer's step statistics (``last_step_scale``, ``last_trace_norm``), which the learner fills
+        self.stream_optimizer = cast(StreamOptimizer, optimizer)
         self.group = _find_group(optimizer, params, what)
         ids = {id(p) for p in params}
         extra = [p for p in optimizer.param_groups[self.group]["params"] if id(p) not in ids]
@@ -237,18 +241,21 @@ class _Network:
         self.version = _versions(self.params)
 
     def reset_bound(self) -> None:
+        """The bound of ``max |w|`` computed exactly."""
         self.info[self.at + N_WMAX] = _max_abs(self.params)
 
     def set_hyperparameters(self) -> None:
+        """The program's hyperparameter block from the optimizer group (rewritten only when it changed)."""
         self.program.set_hyperparameters(self.optimizer.param_groups[self.group])
 
-    def report(self) -> tuple[float, float]:
-        """The step's scale and bound norm, mirrored into the optimizer's ``last_step_scale`` / ``last_trace_norm``."""
-        scale, norm = float(self.info[self.at + N_SCALE]), float(self.info[self.at + N_BNORM])
-        scales = getattr(self.optimizer, "last_step_scale", None)
-        norms = getattr(self.optimizer, "last_trace_norm", None)
-        if scales is not None and norms is not None and self.group < min(len(scales), len(norms)):
-            scales[self.group], norms[self.group] = scale, norm
+    def report(self, info: list[float]) -> tuple[float, float]:
+        """
+        The step's scale and bound norm from the info values ``info``, mirrored into the optimizer's
+        ``last_step_scale`` / ``last_trace_norm`` of the group.
+        """
+        scale, norm = info[self.at + N_SCALE], info[self.at + N_BNORM]
+        optimizer, group = self.stream_optimizer, self.group
+        optimizer.last_step_scale[group], optimizer.last_trace_norm[group] = scale, norm
         return scale, norm
 
 
@@ -279,6 +286,7 @@ class _FusedLearner:
         self._forget_forward_passes()
 
     def _forget_forward_passes(self) -> None:
+        """Drop the forward passes kept for later calls (the weights changed)."""
         raise NotImplementedError
 
     def _sync(self) -> None:
@@ -287,14 +295,16 @@ class _FusedLearner:
         (one sum of version counters per network: the bounds are recomputed and the forward passes kept are
         dropped) and the group hyperparameters.
         """
-        if self.optimizer.state is not self._state:
+        optimizer = self.optimizer
+        if optimizer.state is not self._state:
             self._bind()
+        groups = optimizer.param_groups
         written = False
         for network in self._networks:
-            version = _versions(network.params)
+            version = sum(map(_VERSION, network.params))
             if version != network.version:
                 network.version, written = version, True
-            network.set_hyperparameters()
+            network.program.set_hyperparameters(groups[network.group])
         if written:
             self._reset_bounds()
             self._forget_forward_passes()
@@ -304,7 +314,7 @@ class _FusedLearner:
             network.reset_bound()
         self._exact_bounds = True
 
-    def _run(self, kernel: Any, *args: Any) -> int:
+    def _run(self, kernel: Any, args: tuple[Any, ...]) -> int:
         """Run an update kernel; a step refused on a loose bound of ``max |w|`` runs again with the exact bounds."""
         status: int = kernel(*args)
         if status == BAD_WEIGHTS and not self._exact_bounds:
@@ -314,9 +324,11 @@ class _FusedLearner:
             self._exact_bounds = False
         return status
 
-    def _verify_inputs(self, shape: tuple[int, ...], seed: int = 12345) -> list[np.ndarray]:
-        rng = np.random.default_rng(seed)
-        return [rng.standard_normal((1, *shape)).astype(np.float32) for _ in range(2)]
+
+def _verify_inputs(shape: tuple[int, ...], seed: int = 12345) -> list[np.ndarray]:
+    """The random observations of the construction-time check of the fused forward passes."""
+    rng = np.random.default_rng(seed)
+    return [rng.standard_normal((1, *shape)).astype(np.float32) for _ in range(2)]
 
 
 def _close(fused: np.ndarray, reference: torch.Tensor) -> bool:
@@ -396,6 +408,7 @@ class FusedACLearner(_FusedLearner, ACLearner):
             if len(action_space.shape) != 1:
                 raise UnsupportedNetwork(f"Box action spaces must be 1-D, got shape {action_space.shape}")
             self._dist, self._action_dim = GAUSSIAN, int(action_space.shape[0])
+            self._env_action_shape = (1, self._action_dim)
             self._low = _as_input(action_space.low, self._action_dim)
             self._high = _as_input(action_space.high, self._action_dim)
         elif isinstance(action_space, spaces.Discrete):
@@ -441,7 +454,7 @@ class FusedACLearner(_FusedLearner, ACLearner):
         k, policy = self._k, self.policy
         out_a = np.zeros(self._actor.program.out_size, dtype=np.float32)
         out_c = np.zeros(1, dtype=np.float32)
-        for obs in self._verify_inputs(self._obs_shape):
+        for obs in _verify_inputs(self._obs_shape):
             k.net_forward(self._actor.program.net, 1, obs.reshape(-1), out_a)
             k.net_forward(self._critic.program.net, 1, obs.reshape(-1), out_c)
             with torch.no_grad():
@@ -482,7 +495,7 @@ class FusedACLearner(_FusedLearner, ACLearner):
             fused = [torch.softmax(torch.from_numpy(fused[0].copy()).double(), 0).numpy()]
         if any(e is None for e in expected):
             return
-        if not all(_close(f, e) for f, e in zip(fused, expected, strict=True)):
+        if not all(_close(f, cast(torch.Tensor, e)) for f, e in zip(fused, expected, strict=True)):
             raise UnsupportedNetwork("the policy's action distribution differs from the fused heads")
 
     def _input(self, obs: np.ndarray) -> np.ndarray:
@@ -496,12 +509,16 @@ class FusedACLearner(_FusedLearner, ACLearner):
     def _action_arrays(self) -> tuple[np.ndarray, np.ndarray]:
         """New arrays for a sampled action and its environment version (dummies for a softmax policy)."""
         if self._gaussian:
-            return np.empty(self._action_dim, dtype=np.float32), np.empty((1, self._action_dim), dtype=np.float32)
+            return _empty(self._action_dim, _F32), _empty(self._env_action_shape, _F32)
         return self._no_action, self._no_env_action
 
     def act(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         prepared = self._prepared
-        if prepared is not None and obs is self._act_obs and _versions(self._actor.params) == self._actor.version:
+        if (
+            prepared is not None
+            and obs is self._act_obs
+            and sum(map(_VERSION, self._actor.params)) == self._actor.version
+        ):
             action, env_action, index = prepared
         else:
             action, env_action = self._action_arrays()
@@ -509,15 +526,16 @@ class FusedACLearner(_FusedLearner, ACLearner):
             index = self._k.ac_act(net, x, self.draws.peek(), self._dist, action, self._low, self._high, env_action)
             self._act_obs = obs
         self._prepared = None
+        if index < 0:
+            detail = repr(action) if self._gaussian else "probabilities not finite"
+            raise DivergenceError(
+                f"the policy's action is not finite ({detail}); the last update left weights whose outputs are "
+                "NaN / Inf"
+            )
         self.draws.advance()
         if not self._gaussian:
             choice = np.array(index, dtype=np.int64)
             return choice, choice[None]
-        if index < 0:
-            raise DivergenceError(
-                f"the policy's action is not finite ({action!r}); the last update left weights whose outputs are "
-                "NaN / Inf"
-            )
         self._last_action = action
         return action, env_action
 
@@ -546,18 +564,17 @@ class FusedACLearner(_FusedLearner, ACLearner):
             if not 0 <= action_i < self._action_dim:
                 raise ValueError(f"Invalid action {action!r} for {self._action_dim} actions")
         next_action, next_env_action = self._action_arrays()
-        status = self._run(
-            self._k.ac_update, self._actor.program.net, self._critic.program.net, x, x_next, x_act, action_f,
-            action_i, self._dist, self.gamma, self.entropy_coef, float(reward), 1 if terminated else 0,
-            1 if reset else 0, ready, self.draws.peek(), self._low, self._high, next_action, next_env_action,
-            self._info, self.stats,
-        )  # fmt: skip
-        info = self._info
-        delta, entropy = float(info[I_DELTA]), float(info[I_ENTROPY])
+        status = self._run(self._k.ac_update, (
+            self._actor.program.net, self._critic.program.net, x, x_next, x_act, action_f, action_i, self._dist,
+            self.gamma, self.entropy_coef, float(reward), 1 if terminated else 0, 1 if reset else 0, ready,
+            self.draws.peek(), self._low, self._high, next_action, next_env_action, self._info, self.stats,
+        ))  # fmt: skip
+        info = self._info.tolist()
+        delta, entropy = info[I_DELTA], info[I_ENTROPY]
         if status == BAD_DELTA:
             return tuple.__new__(ACUpdateInfo, (delta, entropy, math.nan, math.nan, math.nan))  # type: ignore[type-var]
-        scale_a, norm_a = self._actor.report()
-        scale_c, norm_c = self._critic.report()
+        scale_a, norm_a = self._actor.report(info)
+        scale_c, norm_c = self._critic.report(info)
         trace_norm = norm_a + norm_c
         if status != OK:
             if math.isfinite(trace_norm):
@@ -626,7 +643,7 @@ class FusedValueLearner(_FusedLearner, ValueLearner):
 
     def _verify(self) -> None:
         out = np.zeros(self.n_outputs, dtype=np.float32)
-        for obs in self._verify_inputs(self._obs_shape):
+        for obs in _verify_inputs(self._obs_shape):
             self._k.net_forward(self._net.program.net, 0, obs.reshape(-1), out)
             try:
                 with torch.no_grad():
@@ -658,17 +675,17 @@ class FusedValueLearner(_FusedLearner, ValueLearner):
         slot = 0 if obs is slots[0] else (1 if obs is slots[1] else -1)
         self._slot_obs = [None, None]
         x = _as_input(obs, self._in_size)
-        status = self._run(
-            self._k.value_update, self._net.program.net, x, slot, index, float(target), 1 if cut_trace else 0,
-            1 if reset else 0, self._info, self.stats,
-        )  # fmt: skip
-        delta = float(self._info[I_DELTA])
+        status = self._run(self._k.value_update, (
+            self._net.program.net, x, slot, index, float(target), 1 if cut_trace else 0, 1 if reset else 0,
+            self._info, self.stats,
+        ))  # fmt: skip
+        info = self._info.tolist()
         if status == BAD_DELTA:
-            return ValueUpdateInfo(delta, math.nan, math.nan)
-        scale, norm = self._net.report()
+            return ValueUpdateInfo(info[I_DELTA], math.nan, math.nan)
+        scale, norm = self._net.report(info)
         if status != OK and math.isfinite(norm):
             norm = math.inf  # the bound overflowed: report the divergence
-        return ValueUpdateInfo(delta, scale, norm)
+        return ValueUpdateInfo(info[I_DELTA], scale, norm)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -722,8 +739,9 @@ def _input_shape(network: nn.Module, leaves: list[nn.Module], obs_shape: tuple[i
     raise UnsupportedNetwork("cannot infer the observation shape of the network: pass obs_shape")
 
 
-def fused_message(learner: FusedACLearner | FusedValueLearner) -> str:
-    """The message of the backend choice for a fused learner."""
-    if learner.compile_seconds > 0.0:
-        return f"numba kernels, compiled or loaded from cache in {learner.compile_seconds:.1f} s"
+def fused_message(learner: Learner) -> str:
+    """The message of the backend choice for a fused learner (with the kernels' compile time it caused)."""
+    seconds = float(getattr(learner, "compile_seconds", 0.0))
+    if seconds > 0.0:
+        return f"numba kernels, compiled or loaded from cache in {seconds:.1f} s"
     return "numba kernels"
