@@ -278,7 +278,7 @@ def test_divergence_is_reported_and_not_saved(tmp_path) -> None:
     with torch.no_grad():
         model.policy.value_net.weight.fill_(float("inf"))
     before = model.policy.action_net.weight.detach().clone()
-    with pytest.raises(DivergenceError, match="diverged"):
+    with pytest.raises(DivergenceError, match=r"StreamAC diverged at step 1: TD error"):
         model.learn(20)
     torch.testing.assert_close(model.policy.action_net.weight.detach(), before)
     with pytest.raises(DivergenceError, match="not saved"):

@@ -38,7 +38,7 @@ from stable_baselines3.common.vec_env import VecEnv, is_vecenv_wrapped, unwrap_v
 from stable_baselines3.common.vec_env.patch_gym import _patch_env
 
 from sb3_stream.common.checks import check_keywords, check_policy_kwargs
-from sb3_stream.common.learner import Learner
+from sb3_stream.common.learner import BACKENDS, Learner
 from sb3_stream.common.normalize import (
     ObservationNormalizer,
     RewardScaler,
@@ -59,8 +59,6 @@ from sb3_stream.common.utils import (
 from sb3_stream.common.vec_env import StreamVecEnv
 
 SelfStreamAlgorithm = TypeVar("SelfStreamAlgorithm", bound="StreamAlgorithm")
-
-BACKENDS = ("auto", "fused", "autograd")
 
 
 class StreamAlgorithm(BaseAlgorithm):
@@ -422,7 +420,7 @@ class StreamAlgorithm(BaseAlgorithm):
 
     def _raise_divergence(self, delta: float, trace_norm: float) -> None:
         raise DivergenceError(
-            f"{type(self).__name__} diverged at step {self.num_timesteps}: TD error δ={delta!r}, trace L1 norm "
+            f"TD error δ={delta!r}, trace L1 norm "
             f"‖z‖₁={trace_norm!r} (inf: a new weight or trace would not be finite, or a weight would pass 1e12). "
             "Nothing of this step was "
             "written (weights, traces and normalization statistics are those before it), so the model can be saved "
@@ -474,11 +472,12 @@ class StreamAlgorithm(BaseAlgorithm):
             obs = cast(np.ndarray, self._last_input)
             try:
                 learner_action, actions = self._stream_step(obs)  # A ~ π(·|S)
-            except DivergenceError:
+            except DivergenceError as error:
+                diverged = self._divergence_at_this_step(error)
                 # the last update left weights with non-finite outputs: undo it where the learner can
                 if undo.saved and self.learner is not None and self.learner.undo_last_update():
                     self._undo_step(undo)
-                raise
+                raise diverged from None
             undo.save()
             step = env.step(actions)
             new_obs, rewards, dones, infos = cast(np.ndarray, step[0]), step[1], step[2], step[3]
@@ -489,9 +488,10 @@ class StreamAlgorithm(BaseAlgorithm):
             next_obs, terminated, new_input = self._arriving_inputs(new_obs, done, infos[0])
             try:
                 self._stream_update(obs, learner_action, reward, next_obs, terminated, done, new_input)
-            except DivergenceError:
+            except DivergenceError as error:
+                diverged = self._divergence_at_this_step(error)
                 self._undo_step(undo)  # the learner wrote nothing; the statistics are put back
-                raise
+                raise diverged from None
             self._last_obs, self._last_input, self._last_episode_starts = new_obs, new_input, dones
             self._update_current_progress_remaining(self.num_timesteps, total_timesteps)
             if not self._constant_lr:
@@ -509,6 +509,9 @@ class StreamAlgorithm(BaseAlgorithm):
         callback.on_rollout_end()
         callback.on_training_end()
         return self
+
+    def _divergence_at_this_step(self, error: DivergenceError) -> DivergenceError:
+        return DivergenceError(f"{type(self).__name__} diverged at step {self.num_timesteps}: {error}")
 
     def _arriving_inputs(
         self, new_obs: np.ndarray, done: bool, info: dict[str, Any]

@@ -32,10 +32,13 @@ from typing import ClassVar, NamedTuple
 
 import numpy as np
 
+#: the update backends an algorithm accepts: ``"auto"`` (fused when it supports the model), ``"fused"``, ``"autograd"``
+BACKENDS = ("auto", "fused", "autograd")
+
 #: layout of :attr:`Learner.stats`: the number of successful updates, then the sums of |δ|, the entropy,
 #: ``[α_eff < α]`` and ``α_eff / α`` of the actor (``A``) and of the critic or value network (``C``)
 S_COUNT, S_ABS_DELTA, S_ENTROPY, S_SCALED_A, S_SCALE_A, S_SCALED_C, S_SCALE_C = range(7)
-STATS_SIZE = 8
+STATS_SIZE = 7
 
 #: the statistics of the actor-critic learners, logged as ``train/<name>`` (their means)
 AC_STATISTICS: dict[str, int] = {
@@ -112,7 +115,8 @@ class ActionDraws:
 
     def advance(self) -> None:
         """The action of :meth:`peek` was taken: move to the next row."""
-        self.peek()
+        if self._index >= self._block.shape[0]:
+            self.peek()  # (no row drawn yet)
         self._index += 1
 
 
@@ -136,9 +140,9 @@ class Learner(ABC):
 
     def undo_last_update(self) -> bool:
         """
-        Put the weights and optimizer state back as they were before the last update, when that update turned
-        out to give non-finite outputs (seen at the next forward pass). ``False`` when this learner keeps no
-        copy (the fused kernels check before writing instead): nothing is changed then.
+        Put the weights, optimizer state and statistics sums back as they were before the last update, when that
+        update turned out to give non-finite outputs (seen at the next forward pass). ``False`` when this learner
+        keeps no copy (the fused kernels check before writing instead): nothing is changed then.
         """
         return False
 
@@ -168,7 +172,7 @@ class ACLearner(Learner):
 
         :return: the action as the update needs it (float32 ``(action_dim,)``, unclipped; or int64 ``()``) and
             the batch of one action for the environment (``(1, action_dim)`` clipped, or ``(1,)``)
-        :raises DivergenceError: when the policy's outputs (so the action) are not finite
+        :raises DivergenceError: when the policy's outputs (so the action) are not finite; no draw is consumed
         """
 
     @abstractmethod

@@ -56,6 +56,25 @@ class _LastStepReport:
         super().__setstate__(state)  # type: ignore[misc]
         self._init_last_step_report()
 
+    def _bounded_step(self, i: int, delta: float, norm: float, params: list[Tensor], directions: list[Tensor]) -> bool:
+        """
+        The overshooting-bounded step of group ``i`` along ``directions`` (ObGD: the traces; Adaptive ObGD: the
+        normalized traces) of L1 norm ``norm``: ``M = α κ max(|δ|, 1) norm``, ``α_eff = α / max(M, 1)``,
+        ``w ← w + α_eff δ u``. Records ``α_eff / α`` and the norm; writes nothing when ``M`` is not finite.
+
+        :return: whether the step was taken
+        """
+        group = self.param_groups[i]
+        alpha = group["lr"]
+        bound = alpha * group["kappa"] * max(abs(delta), 1.0) * norm
+        scale = 1.0 / bound if bound > 1.0 else 1.0
+        self.last_step_scale[i] = scale if math.isfinite(bound) else math.nan
+        self.last_trace_norm[i] = norm
+        if not math.isfinite(bound):
+            return False  # diverged: leave the weights as they are, the caller reports the error
+        torch._foreach_add_(params, directions, alpha=alpha * scale * delta)
+        return True
+
 
 def _check_hyperparameters(lr: float, gamma: float, lamda: float, kappa: float) -> None:
     if not (math.isfinite(lr) and lr > 0.0):
@@ -129,19 +148,9 @@ class ObGD(_LastStepReport, Optimizer):
         :param reset: zero the traces after the update (episode end / non-greedy action)
         """
         delta = float(delta)
-        delta_bar = max(abs(delta), 1.0)
         for i, group in enumerate(self.param_groups):
             params, traces, z_norm = self._accumulate_traces(group)
-            alpha = group["lr"]
-            bound = alpha * group["kappa"] * delta_bar * z_norm
-            scale = 1.0 / bound if bound > 1.0 else 1.0
-            self.last_step_scale[i] = scale
-            self.last_trace_norm[i] = z_norm
-            if not math.isfinite(bound):
-                self.last_step_scale[i] = math.nan
-                continue  # diverged: leave the weights as they are, the caller reports the error
-            torch._foreach_add_(params, traces, alpha=alpha * scale * delta)
-            if reset:
+            if self._bounded_step(i, delta, z_norm, params, traces) and reset:
                 torch._foreach_zero_(traces)
 
     @torch.no_grad()
@@ -211,7 +220,6 @@ class AdaptiveObGD(_LastStepReport, Optimizer):
         :param reset: zero the traces after the update (the second moments are kept)
         """
         delta = float(delta)
-        delta_bar = max(abs(delta), 1.0)
         for i, group in enumerate(self.param_groups):
             decay = group["gamma"] * group["lamda"]
             beta2, eps = group["beta2"], group["eps"]
@@ -231,16 +239,7 @@ class AdaptiveObGD(_LastStepReport, Optimizer):
                 params.append(p)
                 traces.append(z)
                 directions.append(u)
-            alpha = group["lr"]
-            bound = alpha * group["kappa"] * delta_bar * u_norm
-            scale = 1.0 / bound if bound > 1.0 else 1.0
-            self.last_step_scale[i] = scale
-            self.last_trace_norm[i] = u_norm
-            if not math.isfinite(bound):
-                self.last_step_scale[i] = math.nan
-                continue  # diverged: leave the weights as they are, the caller reports the error
-            torch._foreach_add_(params, directions, alpha=alpha * scale * delta)
-            if reset:
+            if self._bounded_step(i, delta, u_norm, params, directions) and reset:
                 torch._foreach_zero_(traces)
 
     @torch.no_grad()

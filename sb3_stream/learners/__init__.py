@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, TypeVar
 import torch
 from torch import nn
 
-from sb3_stream.common.learner import ACLearner, ActionDraws, Learner, ValueLearner
+from sb3_stream.common.learner import BACKENDS, ACLearner, ActionDraws, Learner, ValueLearner
 from sb3_stream.learners.autograd import AutogradACLearner, AutogradValueLearner, StepGuard, all_finite
 
 if TYPE_CHECKING:
@@ -31,9 +31,6 @@ __all__ = [
     "make_ac_learner",
     "make_value_learner",
 ]
-
-#: the accepted values of ``backend``
-BACKENDS = ("auto", "fused", "autograd")
 
 _L = TypeVar("_L", bound=Learner)
 

@@ -219,8 +219,7 @@ class StreamQ(StreamAlgorithm):
         greedy = int(np.argmax(q_values))  # first maximal index: ties → lowest action
         if not math.isfinite(q_values[greedy]):  # (argmax points at a NaN or +inf when there is one)
             raise DivergenceError(
-                f"{type(self).__name__} diverged at step {self.num_timesteps}: q̂(S, ·) = {q_values!r} is not finite; "
-                "the last update left weights whose outputs are NaN / Inf"
+                f"q̂(S, ·) = {q_values!r} is not finite; the last update left weights whose outputs are NaN / Inf"
             )
         self._actions_chosen += 1
         if self.rng.random() < self.exploration_rate:
