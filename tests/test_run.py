@@ -137,3 +137,27 @@ def test_a_callback_returning_false_stops_learning(name: str, backend: str) -> N
     model = make(name, backend)
     model.learn(500, callback=CountSteps(stop_at=37), log_interval=None)
     assert model.num_timesteps == 37
+
+
+def test_the_learner_trusts_its_kept_results_only_while_no_callback_runs(backend: str) -> None:
+    """Without a callback nothing else runs between two steps; with one (or after learn) the learner checks."""
+    model = make("StreamAC-gaussian", backend)
+    seen: list[bool] = []
+    build = model._build_learner
+
+    def build_and_spy() -> None:
+        build()
+        learner: Any = model.learner
+        original = learner.update_and_act
+
+        def spy(*args: Any) -> Any:
+            seen.append(learner.external_writes)
+            return original(*args)
+
+        learner.update_and_act = spy
+
+    model._build_learner = build_and_spy  # type: ignore[method-assign]
+    model.learn(20, log_interval=None)
+    assert seen == [False] * 20 and model.learner is not None and model.learner.external_writes
+    model.learn(20, callback=CountSteps(), reset_num_timesteps=False, log_interval=None)
+    assert seen[20:] == [True] * 20

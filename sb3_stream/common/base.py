@@ -22,7 +22,7 @@ import time
 import warnings
 import zipfile
 from abc import abstractmethod
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from typing import Any, ClassVar, TypeVar, cast
 
 import numpy as np
@@ -455,55 +455,65 @@ class StreamAlgorithm(BaseAlgorithm):
             raise ValueError(f"Invalid log_interval={log_interval!r}: expected a number of episodes >= 1, or None")
         configure_single_sample_torch(self.num_threads)
         new_episode = reset_num_timesteps or self._last_obs is None
+        # with no callback of the user's, nothing but this loop runs between two steps: nothing else can write the
+        # weights, and the per-step callback calls have nobody to call (the progress bar aside)
+        user_callback = callback is not None
+        calls_back = user_callback or progress_bar
         total_timesteps, callback = self._setup_learn(
             total_timesteps, callback, reset_num_timesteps, tb_log_name or type(self).__name__, progress_bar
         )
         if new_episode:
             self._reset_traces()
         self._build_learner()
+        assert self.learner is not None
+        self.learner.external_writes = user_callback
         self.logger.record("config/backend", self.learner_backend, exclude="stdout")
         if new_episode or self._last_input is None:
             self._last_input = self.obs_normalizer.update_normalize(cast(np.ndarray, self._last_obs))
         callback.on_training_start(locals(), globals())
         callback.on_rollout_start()
         undo = _StatisticsUndo(self.obs_normalizer.statistics, self.reward_scaler)
-        env = cast(VecEnv, self.env)
-        while self.num_timesteps < total_timesteps:
-            obs = cast(np.ndarray, self._last_input)
-            try:
-                learner_action, actions = self._stream_step(obs)  # A ~ π(·|S)
-            except DivergenceError as error:
-                diverged = self._divergence_at_this_step(error)
-                # the last update left weights with non-finite outputs: undo it where the learner can
-                if undo.saved and self.learner is not None and self.learner.undo_last_update():
-                    self._undo_step(undo)
-                raise diverged from None
-            undo.save()
-            step = env.step(actions)
-            new_obs, rewards, dones, infos = cast(np.ndarray, step[0]), step[1], step[2], step[3]
-            self.num_timesteps += 1
-            reward, done = float(rewards[0]), bool(dones[0])
-            if not math.isfinite(reward):
-                check_finite(np.zeros(1), rewards)
-            next_obs, terminated, new_input = self._arriving_inputs(new_obs, done, infos[0])
-            try:
-                self._stream_update(obs, learner_action, reward, next_obs, terminated, done, new_input)
-            except DivergenceError as error:
-                diverged = self._divergence_at_this_step(error)
-                self._undo_step(undo)  # the learner wrote nothing; the statistics are put back
-                raise diverged from None
-            self._last_obs, self._last_input, self._last_episode_starts = new_obs, new_input, dones
-            self._update_current_progress_remaining(self.num_timesteps, total_timesteps)
-            if not self._constant_lr:
-                self._update_learning_rate(self.policy.optimizer)
-            if done:  # Monitor's "episode" info (and "is_success") only come with an episode end
-                self._update_info_buffer(infos, dones)
-                self._episode_num += 1
-            callback.update_locals(locals())
-            if not callback.on_step():
-                break
-            if done and log_interval is not None and self._episode_num % log_interval == 0:
-                self.dump_logs()
+        env, normalize = cast(VecEnv, self.env), self.obs_normalizer.update_normalize
+        try:
+            while self.num_timesteps < total_timesteps:
+                obs = cast(np.ndarray, self._last_input)
+                try:
+                    learner_action, actions = self._stream_step(obs)  # A ~ π(·|S)
+                except DivergenceError as error:
+                    diverged = self._divergence_at_this_step(error)
+                    # the last update left weights with non-finite outputs: undo it where the learner can
+                    if undo.saved and self.learner.undo_last_update():
+                        self._undo_step(undo)
+                    raise diverged from None
+                undo.save()
+                step = env.step(actions)
+                new_obs, rewards, dones, infos = cast(np.ndarray, step[0]), step[1], step[2], step[3]
+                self.num_timesteps += 1
+                reward, done = float(rewards[0]), bool(dones[0])
+                if not math.isfinite(reward):
+                    check_finite(np.zeros(1), rewards)
+                next_obs, terminated, new_input = _arriving_inputs(normalize, new_obs, done, infos[0])
+                try:
+                    self._stream_update(obs, learner_action, reward, next_obs, terminated, done, new_input)
+                except DivergenceError as error:
+                    diverged = self._divergence_at_this_step(error)
+                    self._undo_step(undo)  # the learner wrote nothing; the statistics are put back
+                    raise diverged from None
+                self._last_obs, self._last_input, self._last_episode_starts = new_obs, new_input, dones
+                self._update_current_progress_remaining(self.num_timesteps, total_timesteps)
+                if not self._constant_lr:
+                    self._update_learning_rate(self.policy.optimizer)
+                if done:  # Monitor's "episode" info (and "is_success") only come with an episode end
+                    self._update_info_buffer(infos, dones)
+                    self._episode_num += 1
+                if calls_back:
+                    callback.update_locals(locals())
+                    if not callback.on_step():
+                        break
+                if done and log_interval is not None and self._episode_num % log_interval == 0:
+                    self.dump_logs()
+        finally:
+            self.learner.external_writes = True  # user code may write the weights before the next call
         if log_interval is not None and self.num_timesteps > self._last_dump_timesteps:
             self.dump_logs()  # the steps since the last episode-end dump (a short run still logs its scalars)
         callback.on_rollout_end()
@@ -512,22 +522,6 @@ class StreamAlgorithm(BaseAlgorithm):
 
     def _divergence_at_this_step(self, error: DivergenceError) -> DivergenceError:
         return DivergenceError(f"{type(self).__name__} diverged at step {self.num_timesteps}: {error}")
-
-    def _arriving_inputs(
-        self, new_obs: np.ndarray, done: bool, info: dict[str, Any]
-    ) -> tuple[np.ndarray, bool, np.ndarray]:
-        """
-        Normalize the observations of a step as they arrive (statistics updated first: the paper's order).
-
-        :return: S′ (the terminal observation at an episode end), whether it is terminal (not a time-limit
-            truncation), and the observation acted on next
-        """
-        normalize = self.obs_normalizer.update_normalize
-        if not done:
-            new_input = normalize(new_obs)
-            return new_input, False, new_input
-        next_obs = normalize(info["terminal_observation"][None], "environment (terminal observation)")
-        return next_obs, not info.get("TimeLimit.truncated", False), normalize(new_obs)
 
     def _undo_step(self, undo: _StatisticsUndo) -> None:
         """
@@ -676,6 +670,23 @@ class _StatisticsUndo:
             rms._count[0], rms.mean[()], rms.p[()] = int(reward[0]), reward[1], reward[2]
             scaler.returns[:] = reward[3:]
         self.saved = False
+
+
+def _arriving_inputs(
+    normalize: Callable[..., np.ndarray], new_obs: np.ndarray, done: bool, info: dict[str, Any]
+) -> tuple[np.ndarray, bool, np.ndarray]:
+    """
+    The observations of a step normalized as they arrive (statistics updated first: the paper's order).
+
+    :param normalize: the policy's ``obs_normalizer.update_normalize``
+    :return: S′ (the terminal observation at an episode end), whether it is terminal (not a time-limit
+        truncation), and the observation acted on next
+    """
+    if not done:
+        new_input = normalize(new_obs)
+        return new_input, False, new_input
+    next_obs = normalize(info["terminal_observation"][None], "environment (terminal observation)")
+    return next_obs, not info.get("TimeLimit.truncated", False), normalize(new_obs)
 
 
 def sign(x: float) -> float:

@@ -127,6 +127,11 @@ class Learner(ABC):
     backend: ClassVar[str]
     #: ``train/<name>`` → index in :attr:`stats` of the statistics this learner sums
     statistics: ClassVar[dict[str, int]]
+    #: whether code other than this learner (a callback, the user) may write the weights between two of its
+    #: calls. A learner that keeps results across calls (forward passes, a prepared action, bounds of the
+    #: weights) then checks torch's version counters at every call (~0.1 µs per tensor); the learn loop sets it
+    #: to ``False`` while nothing but the loop runs between two steps (no callback given).
+    external_writes: bool = True
 
     def __init__(self) -> None:
         #: sums over the successful updates since the last :meth:`pop_statistics` (layout ``S_*``)

@@ -267,6 +267,7 @@ class _FusedLearner:
     """
 
     backend: ClassVar[str] = "fused"
+    external_writes: bool  # (see Learner)
 
     def _load(self, optimizer: torch.optim.Optimizer) -> None:
         loaded_before = _KERNELS is not None
@@ -301,9 +302,10 @@ class _FusedLearner:
         groups = optimizer.param_groups
         written = False
         for network in self._networks:
-            version = sum(map(_VERSION, network.params))
-            if version != network.version:
-                network.version, written = version, True
+            if self.external_writes:
+                version = sum(map(_VERSION, network.params))
+                if version != network.version:
+                    network.version, written = version, True
             network.program.set_hyperparameters(groups[network.group])
         if written:
             self._reset_bounds()
@@ -517,7 +519,7 @@ class FusedACLearner(_FusedLearner, ACLearner):
         if (
             prepared is not None
             and obs is self._act_obs
-            and sum(map(_VERSION, self._actor.params)) == self._actor.version
+            and (not self.external_writes or sum(map(_VERSION, self._actor.params)) == self._actor.version)
         ):
             action, env_action, index = prepared
         else:
@@ -657,7 +659,7 @@ class FusedValueLearner(_FusedLearner, ValueLearner):
     def values(self, obs: np.ndarray) -> np.ndarray:
         slots = self._slot_obs
         if obs is slots[0] or obs is slots[1]:
-            if _versions(self._net.params) == self._net.version:
+            if not self.external_writes or _versions(self._net.params) == self._net.version:
                 return self._net.program.output(0 if obs is slots[0] else 1).copy()
             self._forget_forward_passes()
         slot = self._next_slot
