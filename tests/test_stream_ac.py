@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-from sb3_stream.learners.autograd import AutogradACLearner
 from stable_baselines3.common.callbacks import (
     BaseCallback,
     CheckpointCallback,
@@ -26,6 +25,7 @@ from sb3_stream.common.layers import LayerNormLeakyReLU
 from sb3_stream.common.learner import ActionDraws
 from sb3_stream.common.normalize import VecScaleReward, VecTimeFeature
 from sb3_stream.common.optim import TRACE_KEY, AdaptiveObGD, ObGD
+from sb3_stream.learners.autograd import AutogradACLearner
 
 
 def _linear_layers(seq: torch.nn.Module) -> list[torch.nn.Linear]:
