@@ -115,6 +115,10 @@ def test_no_trace_cut_unlike_q() -> None:
     assert StreamSARSA.watkins_cut is False and StreamQ.watkins_cut is True
     assert issubclass(StreamSARSA, StreamQ)
     assert StreamSARSA.__doc__ is not None and ":param exploration_fraction:" in StreamSARSA.__doc__
+    assert ":param trace_cut:" not in StreamSARSA.__doc__
+    with pytest.raises(TypeError, match="trace_cut"):  # Watkins' cut has no meaning for SARSA
+        StreamSARSA("MlpPolicy", "CartPole-v1", trace_cut="after_update")
+    assert StreamSARSA("MlpPolicy", "CartPole-v1").trace_cut is None
 
 
 def test_rejects_bad_input() -> None:

@@ -11,12 +11,14 @@ the terminal observation for the bootstrap only. There is no trace cut for explo
 
 from __future__ import annotations
 
+import inspect
 from typing import Any, ClassVar
 
 import numpy as np
 import torch
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
 
+from sb3_stream.common.checks import check_keywords
 from sb3_stream.stream_q.policies import StreamQPolicy
 from sb3_stream.stream_q.stream_q import StreamQ
 
@@ -97,6 +99,8 @@ class StreamSARSA(StreamQ):
         _init_setup_model: bool = True,
         **kwargs: Any,
     ) -> None:
+        # (checked here: StreamQ.__init__ would take a trace_cut given among the kwargs)
+        check_keywords(type(self).__name__, kwargs, inspect.signature(type(self).__init__).parameters)
         super().__init__(
             policy,
             env,
