@@ -1,11 +1,14 @@
 """
 Throughput benchmark: end-to-end environment steps per second, all in one process with one thread.
 
-For StreamAC on HalfCheetah-v4 and StreamQ on MinAtar Breakout and CartPole-v1 it measures the fused and
-the autograd backend, the environment floor (a random-policy loop through the very same wrappers:
+For StreamAC on HalfCheetah-v4 and StreamQ on MinAtar Breakout, CartPole-v1 and Atari Breakout it measures the
+fused and the autograd backend, the environment floor (a random-policy loop through the very same wrappers:
 Monitor, StreamVecEnv, the time feature and reward scaling; observation normalization is the policy's first
 stage, so it counts as the agent's work) and SB3's PPO / SAC / DQN with their rl-zoo defaults on the same
-environments, then prints a table with the ratios fused/autograd and agent/floor and writes it as JSON.
+environments, then prints a table with the ratios fused/autograd and agent/floor and writes it as JSON. It
+also prints the network's compute and memory floors (``floors.py``: multiply-adds and bytes per update ÷ this
+core's measured rates), the agent's own work per step (the whole step less the env floor's) against them, and the
+per-part timing of one fused ``learn`` (env, observation normalization, action, update, the rest of the loop).
 
     python benchmarks/throughput.py                      # default budgets (a few minutes)
     python benchmarks/throughput.py --steps 5000 --json throughput.json
@@ -36,6 +39,7 @@ CASES = [
     ("HalfCheetah-v4", "StreamAC", "HalfCheetah-v4", "MlpPolicy", ["ppo", "sac"]),
     ("MinAtar/Breakout-v1", "StreamQ", "MinAtar/Breakout-v1", "CnnPolicy", ["ppo", "dqn"]),
     ("CartPole-v1", "StreamQ", "CartPole-v1", "MlpPolicy", ["ppo", "dqn"]),
+    ("ALE/Breakout-v5", "StreamQ", "ALE/Breakout-v5", "CnnPolicy", ["ppo", "dqn"]),
 ]
 
 
@@ -62,6 +66,21 @@ def stream_agent(algo: str, env_id: str, policy: str, backend: str, steps: int, 
     model = cls(policy, _make_env(env_id), seed=0, backend=backend)
     warm, sps = _timed_learn(model, warmup, steps)
     return {"steps_per_second": sps, "warmup_seconds": warm, "backend": model.learner_backend}
+
+
+def stream_parts(algo: str, env_id: str, policy: str, steps: int, warmup: int) -> dict[str, Any]:
+    """The fused agent's per-part timing (µs per step, see ``floors.part_timing``) and its network's floors."""
+    from floors import network_floors, part_timing
+
+    import sb3_stream
+
+    model = getattr(sb3_stream, algo)(policy, _make_env(env_id), seed=0, backend="fused")
+    model.learn(warmup, log_interval=None)
+    return {"parts_us": part_timing(model, steps), "network": network_floors(model, RATES)}
+
+
+#: this core's multiply-add rate and copy bandwidth (measured in main)
+RATES: dict[str, float] = {}
 
 
 def env_floor(algo: str, env_id: str, policy: str, steps: int) -> dict[str, Any]:
@@ -152,6 +171,9 @@ def main() -> None:
     if not cases:
         parser.error(f"--envs: no case among {args.envs}; the cases are {[case[0] for case in CASES]}")
 
+    from floors import machine_rates
+
+    RATES.update(machine_rates())
     rows = []
     for label, algo, env_id, policy, baselines in cases:
         row: dict[str, Any] = {"env": label, "algo": algo}
@@ -174,6 +196,12 @@ def main() -> None:
         row["agent_step_over_floor_step"] = float(np.median(over_floor))  # (1/fused) / (1/floor)
         row["all_fused_over_autograd"] = over_autograd
         row["all_agent_step_over_floor_step"] = over_floor
+        row.update(stream_parts(algo, env_id, policy, args.steps, args.warmup))
+        # the agent's own work: the whole step less the env floor's step (medians of the repetitions)
+        agent_us = [1e6 / f - 1e6 / e for f, e in zip(sps["fused"], sps["env_floor"], strict=True)]
+        row["agent_us"] = float(np.median(agent_us))
+        row["agent_over_compute_floor"] = row["agent_us"] / row["network"]["compute_floor_us"]
+        row["agent_over_memory_floor"] = row["agent_us"] / row["network"]["memory_floor_us"]
         if not args.skip_baselines:
             for name in baselines:
                 row[name] = sb3_baseline(name, env_id, args.baseline_steps)
@@ -199,8 +227,32 @@ def main() -> None:
     for r in rows:
         ratios = ", ".join(f"{x:.2f}" for x in r["all_agent_step_over_floor_step"])
         print(f"agent step / floor step per repetition, {r['env']}: {ratios}")
+    print(
+        f"\nfloors (this core: {RATES['macs_per_second'] / 1e9:.1f} G multiply-adds/s in a one-thread float32 matmul, "
+        f"{RATES['copy_bytes_per_second'] / 1e9:.1f} GB/s copy bandwidth, read + write; see floors.py)"
+    )
+    print(
+        f"{'env':<22} {'step µs':>8} {'floor µs':>9} {'agent µs':>9} {'compute fl.':>11} {'memory fl.':>10} "
+        f"{'agent/compute':>13} {'agent/memory':>12}"
+    )
+    for r in rows:
+        n = r["network"]
+        print(
+            f"{r['env']:<22} {1e6 / r['fused']['steps_per_second']:>8.1f} "
+            f"{1e6 / r['env_floor']['steps_per_second']:>9.1f} {r['agent_us']:>9.1f} {n['compute_floor_us']:>11.1f} "
+            f"{n['memory_floor_us']:>10.1f} {r['agent_over_compute_floor']:>12.2f}x "
+            f"{r['agent_over_memory_floor']:>11.2f}x"
+        )
+    print("\nper-part timing of one fused learn() (µs per step; the timers add ~0.1 µs per part)")
+    print(f"{'env':<22} " + " ".join(f"{k:>9}" for k in ("env", "normalize", "act", "update", "loop", "step")))
+    for r in rows:
+        parts = r["parts_us"]
+        print(
+            f"{r['env']:<22} "
+            + " ".join(f"{parts[k]:>9.1f}" for k in ("env", "normalize", "act", "update", "loop", "step"))
+        )
     print("\ncompile / warm-up seconds (fused):", {r["env"]: round(r["fused"]["warmup_seconds"], 2) for r in rows})
-    meta = {"machine": platform.platform(), "processor": platform.processor(), "cpus": os.cpu_count()}
+    meta = {"machine": platform.platform(), "processor": platform.processor(), "cpus": os.cpu_count(), **RATES}
     with open(args.json, "w") as f:
         json.dump({"meta": meta, "rows": rows}, f, indent=2)
     print(f"written: {args.json}")

@@ -1,0 +1,197 @@
+"""
+What this machine allows one stream-x step, and where a step's time goes.
+
+- **Compute floor** of a network: the multiply-adds of one update (the forward passes the algorithm runs per
+  step, the weight gradients and the gradients of the layer inputs) ÷ this core's multiply-add rate, measured
+  with a large single-thread float32 matrix product (``torch.mm``).
+- **Memory floor**: the bytes one update must move at the least (every weight and every eligibility trace read
+  once and written once: 16 bytes per parameter, 24 with Adaptive ObGD's second moments) ÷ this core's copy
+  bandwidth, measured as the bytes read plus written per second by ``numpy.copyto`` of an array far larger
+  than the caches.
+- **Per-part timing** of ``learn``: the environment step (the whole wrapped VecEnv), the observation
+  normalization, the action choice (``_stream_step``), the update (``_stream_update``) and the rest of the loop.
+
+    python benchmarks/floors.py                    # the machine's rates and the floors of the paper's networks
+
+:func:`machine_rates`, :func:`network_floors` and :func:`part_timing` are used by ``throughput.py``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+
+def machine_rates(matmul_size: int = 1024, copy_mib: int = 256, repeats: int = 5) -> dict[str, float]:
+    """
+    This core's float32 multiply-add rate (one thread) and copy bandwidth (best of ``repeats``).
+
+    :return: ``{"macs_per_second": ..., "copy_bytes_per_second": ...}``
+    """
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        a = torch.randn(matmul_size, matmul_size)
+        b = torch.randn(matmul_size, matmul_size)
+        out = torch.empty(matmul_size, matmul_size)
+        torch.mm(a, b, out=out)
+        best = min(_seconds(lambda: torch.mm(a, b, out=out), 3) for _ in range(repeats))
+        macs = matmul_size**3 * 3 / best
+    finally:
+        torch.set_num_threads(threads)
+    n = copy_mib * 2**20 // 4
+    src = np.ones(n, dtype=np.float32)
+    dst = np.empty_like(src)
+    np.copyto(dst, src)
+    best = min(_seconds(lambda: np.copyto(dst, src), 2) for _ in range(repeats))
+    return {"macs_per_second": macs, "copy_bytes_per_second": 2 * src.nbytes * 2 / best}
+
+
+def _seconds(fn: Callable[[], Any], times: int) -> float:
+    start = time.perf_counter()
+    for _ in range(times):
+        fn()
+    return time.perf_counter() - start
+
+
+def _layer_macs(network: nn.Module, obs: torch.Tensor) -> list[int]:
+    """Multiply-adds of each ``nn.Linear`` / ``nn.Conv2d`` of ``network`` in one forward pass of ``obs``."""
+    macs: list[int] = []
+
+    def hook(module: nn.Module, inputs: tuple[torch.Tensor, ...], output: torch.Tensor) -> None:
+        if isinstance(module, nn.Linear):
+            macs.append(module.in_features * module.out_features)
+        else:
+            assert isinstance(module, nn.Conv2d)
+            kh, kw = module.kernel_size
+            macs.append(int(output[0].numel()) * module.in_channels * kh * kw // module.groups)
+
+    handles = [m.register_forward_hook(hook) for m in network.modules() if isinstance(m, (nn.Linear, nn.Conv2d))]
+    try:
+        with torch.no_grad():
+            network(obs)
+    finally:
+        for handle in handles:
+            handle.remove()
+    return macs
+
+
+def _update_macs(layer_macs: list[int], forward_passes: int) -> int:
+    """``forward_passes`` forward passes, the weight gradients and the input gradients (all layers but the first)."""
+    total = sum(layer_macs)
+    return forward_passes * total + total + (total - (layer_macs[0] if layer_macs else 0))
+
+
+def network_floors(model: Any, rates: dict[str, float]) -> dict[str, float]:
+    """
+    The compute and memory floors of one step of ``model`` (a stream-x algorithm), in µs.
+
+    Forward passes per step: Stream AC, the critic's v̂(S) and v̂(S′) and the actor's π(·|S′) (π(·|S) was
+    computed by the previous update); the value algorithms, q̂(S′) (q̂(S) was computed to act).
+    """
+    policy = model.policy
+    obs = torch.zeros((1, *model.observation_space.shape))
+    x = policy.obs_normalizer(obs)
+    params = [p for group in policy.optimizer.param_groups for p in group["params"]]
+    n_params = sum(p.numel() for p in params)
+    adaptive = "beta2" in policy.optimizer.param_groups[0]
+    if hasattr(policy, "q_net"):
+        macs = _update_macs(_layer_macs(policy.q_net, x), forward_passes=1)
+    else:
+        actor = nn.Sequential(policy.pi_features_extractor, policy.mlp_extractor.policy_net)
+        critic = nn.Sequential(policy.vf_features_extractor, policy.mlp_extractor.value_net, policy.value_net)
+        actor_layers = _layer_macs(actor, x)
+        latent = actor(x)
+        actor_layers += _layer_macs(policy.action_net, latent)
+        if hasattr(policy, "std_net"):
+            actor_layers += _layer_macs(policy.std_net, latent)
+        macs = _update_macs(actor_layers, 1) + _update_macs(_layer_macs(critic, x), 2)
+    bytes_moved = (24 if adaptive else 16) * n_params
+    return {
+        "params": float(n_params),
+        "macs_per_update": float(macs),
+        "bytes_per_update": float(bytes_moved),
+        "compute_floor_us": macs / rates["macs_per_second"] * 1e6,
+        "memory_floor_us": bytes_moved / rates["copy_bytes_per_second"] * 1e6,
+    }
+
+
+class _Timer:
+    """Wraps a callable and sums the nanoseconds spent in it."""
+
+    def __init__(self, fn: Callable[..., Any]) -> None:
+        self.fn = fn
+        self.ns = 0
+
+    def __call__(self, *args: Any, **kwargs: Any) -> Any:
+        start = time.perf_counter_ns()
+        try:
+            return self.fn(*args, **kwargs)
+        finally:
+            self.ns += time.perf_counter_ns() - start
+
+
+def part_timing(model: Any, steps: int) -> dict[str, float]:
+    """
+    ``model.learn(steps)`` with the parts of a step timed (µs per step): ``env`` (the wrapped VecEnv's step),
+    ``normalize`` (the observation normalization), ``act`` (``_stream_step``), ``update`` (``_stream_update``),
+    ``loop`` (the rest of the learn loop: bookkeeping, logging, schedules). The timers add ~0.1 µs per part.
+    """
+    env, normalizer = model.get_env(), model.policy.obs_normalizer
+    timers = {
+        "env": _Timer(env.step),
+        "normalize": _Timer(normalizer.update_normalize),
+        "act": _Timer(model._stream_step),
+        "update": _Timer(model._stream_update),
+    }
+    env.step, normalizer.update_normalize = timers["env"], timers["normalize"]
+    model._stream_step, model._stream_update = timers["act"], timers["update"]
+    try:
+        start = time.perf_counter_ns()
+        model.learn(steps, log_interval=None, reset_num_timesteps=False)
+        total = time.perf_counter_ns() - start
+    finally:
+        del env.step, normalizer.update_normalize, model._stream_step, model._stream_update
+    parts = {name: timer.ns / steps / 1e3 for name, timer in timers.items()}
+    parts["loop"] = total / steps / 1e3 - sum(parts.values())
+    parts["step"] = total / steps / 1e3
+    return parts
+
+
+def main() -> None:
+    import os
+
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    torch.set_num_threads(1)
+    import sb3_stream
+    from sb3_stream.envs import make_env
+
+    rates = machine_rates()
+    print(
+        f"this core: {rates['macs_per_second'] / 1e9:.1f} G multiply-adds/s (float32 matmul, one thread), "
+        f"copy bandwidth {rates['copy_bytes_per_second'] / 1e9:.1f} GB/s (read + write)"
+    )
+    for algo, env_id, policy in [
+        ("StreamAC", "HalfCheetah-v4", "MlpPolicy"),
+        ("StreamQ", "MinAtar/Breakout-v1", "CnnPolicy"),
+        ("StreamQ", "ALE/Breakout-v5", "CnnPolicy"),
+    ]:
+        try:
+            model = getattr(sb3_stream, algo)(policy, make_env(env_id), seed=0)
+        except Exception as err:  # an environment package missing
+            print(f"{env_id}: skipped ({type(err).__name__}: {err})")
+            continue
+        f = network_floors(model, rates)
+        print(
+            f"{env_id:<22} {algo:<9} {f['params']:>9.0f} params, {f['macs_per_update'] / 1e6:7.2f} M MACs / update: "
+            f"compute floor {f['compute_floor_us']:7.1f} µs, memory floor {f['memory_floor_us']:6.1f} µs"
+        )
+
+
+if __name__ == "__main__":
+    main()
