@@ -59,12 +59,17 @@ def main() -> None:
     parser.add_argument("--gamma", type=float, default=0.99, help="discount factor of the prediction")
     parser.add_argument("--lamda", type=float, default=0.8, help="trace decay λ")
     parser.add_argument("--memory-beta", type=float, default=0.999, help="decay of the observation memory traces")
+    parser.add_argument(
+        "--no-bias-correction",
+        action="store_true",
+        help="raw memory traces (the paper's text) instead of the bias-corrected ones (the official code)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--backend", default="auto", choices=["auto", "fused", "autograd"])
     parser.add_argument("--plot-steps", type=int, default=1000, help="time steps shown in each panel")
     args = parser.parse_args()
 
-    env = ETTStreamEnv(args.csv, memory_beta=args.memory_beta)
+    env = ETTStreamEnv(args.csv, memory_beta=args.memory_beta, bias_correction=not args.no_bias_correction)
     model = StreamTD("MlpPolicy", env, gamma=args.gamma, lamda=args.lamda, seed=args.seed, backend=args.backend)
     recorder = RecordPredictions()
     start = time.perf_counter()

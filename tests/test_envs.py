@@ -276,23 +276,29 @@ def write_ett_csv(path: Path, n_rows: int) -> tuple[np.ndarray, np.ndarray]:
     return features, target
 
 
-def test_ett_env_states_rewards_and_truncation(tmp_path: Path) -> None:
+@pytest.mark.parametrize("bias_correction", [True, False])
+def test_ett_env_states_rewards_and_truncation(tmp_path: Path, bias_correction: bool) -> None:
     features, target = write_ett_csv(tmp_path / "ett.csv", n_rows=6)
     beta = 0.9
-    env = ETTStreamEnv(tmp_path / "ett.csv", memory_beta=beta)
+    env = ETTStreamEnv(tmp_path / "ett.csv", memory_beta=beta, bias_correction=bias_correction)
     assert env.observation_space.shape == (7,) and env.action_space == gym.spaces.Discrete(1)
     assert env.n_steps == 4
     traces = np.zeros(7)
+    n = 0
 
     def expected_state(row: int) -> np.ndarray:
-        nonlocal traces
+        nonlocal traces, n
         observation = np.append(features[row], target[row - 1])  # six loads + previous oil temperature
-        traces = beta * traces + (1 - beta) * observation
-        return traces.astype(np.float32)
+        traces = beta * traces + (1 - beta) * observation  # M ← βM + (1 − β)O
+        n += 1
+        # the official code's bias correction M / (1 − βⁿ): the first state is the first observation itself
+        return (traces / (1 - beta**n) if bias_correction else traces).astype(np.float32)
 
     state, info = env.reset(seed=0)
     assert info["row"] == 1 and state.dtype == np.float32
     np.testing.assert_allclose(state, expected_state(1), rtol=1e-6)
+    if bias_correction:
+        np.testing.assert_allclose(state, np.append(features[1], target[0]), rtol=1e-6)
     rewards = []
     for step in range(env.n_steps):
         state, reward, terminated, truncated, info = env.step(0)
@@ -312,7 +318,7 @@ def test_ett_env_states_rewards_and_truncation(tmp_path: Path) -> None:
 
 def test_ett_env_options(tmp_path: Path) -> None:
     features, target = write_ett_csv(tmp_path / "ett.csv", n_rows=10)
-    env = ETTStreamEnv(tmp_path / "ett.csv", include_observation=True, max_episode_steps=3)
+    env = ETTStreamEnv(tmp_path / "ett.csv", include_observation=True, max_episode_steps=3, bias_correction=False)
     assert env.observation_space.shape == (14,) and env.n_steps == 3
     state, _ = env.reset()
     observation = np.append(features[1], target[0])

@@ -304,12 +304,12 @@ def test_rejects_bad_input() -> None:
 @pytest.mark.skipif(not os.path.isfile(ETT_CSV), reason="ETTh2.csv not found in ../shared/data")
 def test_ett_prediction_improves() -> None:
     """
-    ETTh2 (17,418 steps, one pass), paper settings (γ = 0.99, λ = 0.8, β = 0.999 memory traces).
-    Online predictions (before each update) against the true discounted return; the last 459 steps,
-    whose true return is truncated by the end of the data, are left out.
-    Measured (seed 0): MAE 881 on the first 500 steps, 282 (fused) / 285 (autograd) on the last 500;
-    on the last 1,000 the MAE is 8.9% / 8.4% of the mean true return. Thresholds: end MAE ≤ 0.5 × start
-    MAE, and the last-1,000 MAE ≤ 15% of the mean true return. (After its first ~1,000 steps the error
+    ETTh2 (17,418 steps, one pass), paper settings (γ = 0.99, λ = 0.8, β = 0.999 memory traces,
+    bias-corrected as in the official code). Online predictions (before each update) against the true
+    discounted return; the last 459 steps, whose true return is truncated by the end of the data, are left out.
+    Measured (seed 0): MAE 1375 on the first 500 steps, 271 (fused) / 272 (autograd) on the last 500;
+    on the last 1,000 the MAE is 8.3% / 8.5% of the mean true return (uncorrected traces: 881, 282 / 285,
+    8.9% / 8.4%). Thresholds: end MAE ≤ 0.5 × start MAE, and the last-1,000 MAE ≤ 15% of the mean true return. (After its first ~1,000 steps the error
     stays at 5–15% of the return: the hourly ETTh2 makes γ = 0.99 a 4-day horizon.)
     """
 

@@ -5,9 +5,11 @@ The Electricity Transformer Temperature (ETT) prediction task of the stream-x pa
 The series is one long episode. At time step ``t`` (row ``t`` of the CSV) the observation is the six
 load features of that row plus the oil temperature of the previous row,
 ``O_t = (HUFL_t, HULL_t, MUFL_t, MULL_t, LUFL_t, LULL_t, OT_{t-1})``, and the agent state is the
-vector of memory traces ``S_t = β S_{t-1} + (1 − β) O_t`` (β = 0.999, ``S_{-1} = 0``): the paper
-says "Those memory traces are used as the agent state", so by default the state is the traces only
-(``include_observation=True`` appends them to the raw observation instead).
+vector of memory traces ``M_t = β M_{t-1} + (1 − β) O_t`` (β = 0.999, ``M_{-1} = 0``), bias-corrected as
+the official code does, ``S_t = M_t / (1 − β^n)`` after ``n`` observations (``bias_correction=False`` gives
+the uncorrected ``S_t = M_t`` of the paper's text, which starts at ``(1 − β) O`` and needs ~1/(1 − β) steps to
+reach the level of the series). The paper says "Those memory traces are used as the agent state", so by default
+the state is the traces only (``include_observation=True`` appends them to the raw observation instead).
 
 The cumulant is the oil temperature, chosen as an entry of the observation vector ("nexting"): the
 reward of the step from ``t`` to ``t + 1`` is ``c_{t+1} = OT_t``, the value that first appears in
@@ -16,6 +18,10 @@ reward of the step from ``t`` to ``t + 1`` is ``c_{t+1} = OT_t``, the value that
 first step uses row 1 (row 0 has no previous temperature), the action is a single dummy action
 (``Discrete(1)``), and the episode ends with ``truncated=True`` at the last row: the series stops,
 its last state is not terminal. :func:`ett_discounted_returns` gives the true returns for evaluation.
+
+The official code aligns them differently: its observation of row ``t`` holds all seven columns, ``OT_t``
+included (min-max scaled), and the cumulant of the step from ``t`` is ``OT_{t+2}``, so ``OT_{t+1}`` is never
+predicted. Here every temperature is predicted before it is observed, and the cumulant keeps its units.
 """
 
 from __future__ import annotations
@@ -117,6 +123,8 @@ class ETTStreamEnv(gym.Env[np.ndarray, np.int64]):
     :param memory_beta: decay ``β`` of the memory traces ``S ← β S + (1 − β) O``, in ``[0, 1)`` (paper: 0.999)
     :param include_observation: agent state = ``[O_t, S_t]`` (14 numbers) instead of the traces ``S_t``
         only (7 numbers, the paper's choice)
+    :param bias_correction: divide the memory traces by ``1 − β^n`` after ``n`` observations (the official
+        code's state; ``False``: the raw traces of the paper's text, which start near 0)
     :param max_episode_steps: optional cap on the number of steps (default: the whole series, ``n_rows − 2``
         steps); the episode then ends with ``truncated=True`` earlier
     :param feature_columns: names of the load-feature columns
@@ -128,6 +136,7 @@ class ETTStreamEnv(gym.Env[np.ndarray, np.int64]):
         csv_path: str | os.PathLike[str],
         memory_beta: float = 0.999,
         include_observation: bool = False,
+        bias_correction: bool = True,
         max_episode_steps: int | None = None,
         feature_columns: Sequence[str] = ETT_FEATURE_COLUMNS,
         target_column: str = ETT_TARGET_COLUMN,
@@ -150,12 +159,15 @@ class ETTStreamEnv(gym.Env[np.ndarray, np.int64]):
         self.n_steps = n_steps
         self.memory_beta = float(memory_beta)
         self.include_observation = include_observation
+        self.bias_correction = bias_correction
         self.observation_dim = len(feature_columns) + 1
         state_dim = 2 * self.observation_dim if include_observation else self.observation_dim
         self.observation_space = spaces.Box(low=-np.inf, high=np.inf, shape=(state_dim,), dtype=np.float32)
         self.action_space = spaces.Discrete(1)
         self._row = 1
         self._traces = np.zeros(self.observation_dim, dtype=np.float64)
+        #: observations folded into the traces since the reset
+        self._n_traced = 0
 
     @property
     def cumulants(self) -> np.ndarray:
@@ -175,9 +187,11 @@ class ETTStreamEnv(gym.Env[np.ndarray, np.int64]):
     def _state(self, observation: np.ndarray) -> np.ndarray:
         self._traces *= self.memory_beta
         self._traces += (1.0 - self.memory_beta) * observation
+        self._n_traced += 1
+        traces = self._traces / (1.0 - self.memory_beta**self._n_traced) if self.bias_correction else self._traces
         if self.include_observation:
-            return np.concatenate([observation, self._traces]).astype(np.float32)
-        return self._traces.astype(np.float32)
+            return np.concatenate([observation, traces]).astype(np.float32)
+        return traces.astype(np.float32)
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -192,6 +206,7 @@ class ETTStreamEnv(gym.Env[np.ndarray, np.int64]):
         super().reset(seed=seed)
         self._row = 1
         self._traces = np.zeros(self.observation_dim, dtype=np.float64)
+        self._n_traced = 0
         return self._state(self.observation_at(self._row)), {"row": self._row}
 
     def step(self, action: int | np.integer) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
