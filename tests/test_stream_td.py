@@ -309,8 +309,9 @@ def test_ett_prediction_improves() -> None:
     discounted return; the last 459 steps, whose true return is truncated by the end of the data, are left out.
     Measured (seed 0): MAE 1375 on the first 500 steps, 271 (fused) / 272 (autograd) on the last 500;
     on the last 1,000 the MAE is 8.3% / 8.5% of the mean true return (uncorrected traces: 881, 282 / 285,
-    8.9% / 8.4%). Thresholds: end MAE ≤ 0.5 × start MAE, and the last-1,000 MAE ≤ 15% of the mean true return. (After its first ~1,000 steps the error
-    stays at 5–15% of the return: the hourly ETTh2 makes γ = 0.99 a 4-day horizon.)
+    8.9% / 8.4%). Thresholds: end MAE ≤ 0.5 × start MAE, and the last-1,000 MAE ≤ 15% of the mean true
+    return. (After its first ~1,000 steps the error stays at 5–15% of the return: the hourly ETTh2 makes
+    γ = 0.99 a 4-day horizon.)
     """
 
     class Predictions(BaseCallback):
