@@ -162,8 +162,10 @@ def test_paper_defaults_and_wrapping() -> None:
     assert not set(map(id, policy.actor_parameters())) & set(map(id, policy.critic_parameters()))
 
 
-def test_termination_vs_truncation_is_passed_to_the_update(monkeypatch) -> None:
-    model = StreamAC("MlpPolicy", gym.make("CartPole-v1", max_episode_steps=6), seed=1, backend="autograd")
+@pytest.mark.parametrize("timeout", ["bootstrap", "terminal"])
+def test_termination_vs_truncation_is_passed_to_the_update(monkeypatch, timeout: str) -> None:
+    env = gym.make("CartPole-v1", max_episode_steps=6)
+    model = StreamAC("MlpPolicy", env, seed=1, backend="autograd", timeout=timeout)
     calls = []
     original = AutogradACLearner.update_and_act
 
@@ -176,9 +178,12 @@ def test_termination_vs_truncation_is_passed_to_the_update(monkeypatch) -> None:
     ends = [(t, r) for _, t, r in calls if r]
     assert ends, "episodes must end"
     truncations = [(nxt, t) for nxt, t, r in calls if r and not t]
-    # a time-limit end bootstraps from the terminal observation (time feature = +0.5)
-    for nxt, _ in truncations:
-        assert nxt[0, -1] == pytest.approx(0.5)
+    if timeout == "terminal":  # a time-out is a true termination (the official code, Pardo et al.)
+        assert not truncations
+    else:  # a time-limit end bootstraps from the terminal observation (time feature = +0.5)
+        assert truncations
+        for nxt, _ in truncations:
+            assert nxt[0, -1] == pytest.approx(0.5)
     assert all(not t for _, t, r in calls if not r)
 
 

@@ -249,6 +249,21 @@ def test_bootstraps_on_truncation_and_not_on_termination() -> None:
         assert_tensors_close(rec.w_after, w)
 
 
+def test_timeout_terminal_treats_a_time_limit_as_a_termination() -> None:
+    env = gym.make("CartPole-v1", max_episode_steps=15)
+    model = StreamQ("MlpPolicy", env, seed=0, policy_kwargs=SMALL_NET, timeout="terminal")
+    records = record_updates(model)
+    model.learn(200, log_interval=None)
+    ends = [r for r in records if r.done]
+    assert ends and all(r.terminated for r in ends)  # no bootstrap at a time-out: target = R
+    assert any(info["l"] == 15 for info in model.ep_info_buffer)  # some episodes did end on the time limit
+    for rec in ends[:3]:
+        w, _, _ = reference_update(rec, 0.99, 0.8, 1.0, 2.0, cut=rec.action[1])
+        assert_tensors_close(rec.w_after, w)
+    with pytest.raises(ValueError, match="timeout"):
+        StreamQ("MlpPolicy", "CartPole-v1", timeout="truncate")
+
+
 def test_divergence_is_reported_before_the_update() -> None:
     from sb3_stream.common.utils import DivergenceError
 

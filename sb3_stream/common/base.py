@@ -86,6 +86,10 @@ class StreamAlgorithm(BaseAlgorithm):
     :param time_feature: append the time feature ``t/T − ½`` to the observation (a
         :class:`~sb3_stream.common.normalize.VecTimeFeature` on the env): ``True``, ``False`` or ``"auto"``
         (when the env has a time limit, from its spec or a ``TimeLimit`` wrapper, and 1-D observations)
+    :param timeout: what a time-limit truncation means for the update: ``"bootstrap"`` (the value of the
+        terminal observation is bootstrapped from, as for any state that is not terminal) or ``"terminal"`` (its
+        value is 0, as the official code does and as the time-aware setting of Pardo et al. (2018), which the
+        paper's time feature follows, prescribes)
     :param backend: ``"auto"`` (fused kernel when the network is supported, autograd otherwise),
         ``"fused"`` (raise if unsupported) or ``"autograd"``
     :param num_threads: torch threads during ``learn`` (1: single samples gain nothing from more)
@@ -119,6 +123,7 @@ class StreamAlgorithm(BaseAlgorithm):
         normalize_observations: bool = True,
         scale_rewards: bool = True,
         time_feature: bool | str = "auto",
+        timeout: str = "bootstrap",
         backend: str = "auto",
         num_threads: int | None = 1,
         stats_window_size: int = 100,
@@ -142,6 +147,8 @@ class StreamAlgorithm(BaseAlgorithm):
             raise ValueError(f"Invalid backend={backend!r}: expected one of {BACKENDS}")
         if time_feature not in (True, False, "auto"):
             raise ValueError(f"Invalid time_feature={time_feature!r}: expected True, False or 'auto'")
+        if timeout not in ("bootstrap", "terminal"):
+            raise ValueError(f"Invalid timeout={timeout!r}: expected 'bootstrap' or 'terminal'")
         if env is not None:
             from stable_baselines3.common.base_class import maybe_make_env
 
@@ -170,6 +177,7 @@ class StreamAlgorithm(BaseAlgorithm):
         self.normalize_observations = normalize_observations
         self.scale_rewards = scale_rewards
         self.time_feature = time_feature
+        self.timeout = timeout
         self.backend = backend
         self.num_threads = num_threads
         #: the reward scaling statistics and return trace (saved with the model)
@@ -492,7 +500,7 @@ class StreamAlgorithm(BaseAlgorithm):
                 reward, done = float(rewards[0]), bool(dones[0])
                 if not math.isfinite(reward):
                     check_finite(np.zeros(1), rewards)
-                next_obs, terminated, new_input = _arriving_inputs(normalize, new_obs, done, infos[0])
+                next_obs, terminated, new_input = _arriving_inputs(normalize, new_obs, done, infos[0], self.timeout)
                 try:
                     self._stream_update(obs, learner_action, reward, next_obs, terminated, done, new_input)
                 except DivergenceError as error:
@@ -673,20 +681,22 @@ class _StatisticsUndo:
 
 
 def _arriving_inputs(
-    normalize: Callable[..., np.ndarray], new_obs: np.ndarray, done: bool, info: dict[str, Any]
+    normalize: Callable[..., np.ndarray], new_obs: np.ndarray, done: bool, info: dict[str, Any], timeout: str
 ) -> tuple[np.ndarray, bool, np.ndarray]:
     """
     The observations of a step normalized as they arrive (statistics updated first: the paper's order).
 
     :param normalize: the policy's ``obs_normalizer.update_normalize``
-    :return: S′ (the terminal observation at an episode end), whether it is terminal (not a time-limit
-        truncation), and the observation acted on next
+    :param timeout: ``"terminal"``: a time-limit truncation counts as a termination
+    :return: S′ (the terminal observation at an episode end), whether it is terminal (``v̂(S′) = 0``), and the
+        observation acted on next
     """
     if not done:
         new_input = normalize(new_obs)
         return new_input, False, new_input
     next_obs = normalize(info["terminal_observation"][None], "environment (terminal observation)")
-    return next_obs, not info.get("TimeLimit.truncated", False), normalize(new_obs)
+    terminated = timeout == "terminal" or not info.get("TimeLimit.truncated", False)
+    return next_obs, terminated, normalize(new_obs)
 
 
 def sign(x: float) -> float:

@@ -51,6 +51,10 @@ class StreamAC(StreamAlgorithm):
     :param normalize_observations: Welford observation normalization
     :param scale_rewards: reward scaling
     :param time_feature: append the time feature (``True`` / ``False`` / ``"auto"``)
+    :param timeout: what a time-limit truncation means for the update: ``"bootstrap"`` (the value of the
+        terminal observation is bootstrapped from, as for any state that is not terminal) or ``"terminal"`` (its
+        value is 0, as the official code does and as the time-aware setting of Pardo et al. (2018), which the
+        paper's time feature follows, prescribes)
     :param backend: update backend, ``"auto"``, ``"fused"`` or ``"autograd"``
     :param num_threads: torch threads during learning
     :param stats_window_size: episodes averaged in the rollout logs
@@ -89,6 +93,7 @@ class StreamAC(StreamAlgorithm):
         normalize_observations: bool = True,
         scale_rewards: bool = True,
         time_feature: bool | str = "auto",
+        timeout: str = "bootstrap",
         backend: str = "auto",
         num_threads: int | None = 1,
         stats_window_size: int = 100,
@@ -120,6 +125,7 @@ class StreamAC(StreamAlgorithm):
             normalize_observations=normalize_observations,
             scale_rewards=scale_rewards,
             time_feature=time_feature,
+            timeout=timeout,
             backend=backend,
             num_threads=num_threads,
             stats_window_size=stats_window_size,

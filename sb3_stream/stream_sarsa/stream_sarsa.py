@@ -52,6 +52,10 @@ class StreamSARSA(StreamQ):
     :param scale_rewards: reward scaling by the running std of the discounted return trace
     :param time_feature: append the time feature (``True`` / ``False`` / ``"auto"``); off by default as
         in the paper's MinAtar / Atari agents
+    :param timeout: what a time-limit truncation means for the update: ``"bootstrap"`` (the value of the
+        terminal observation is bootstrapped from, as for any state that is not terminal) or ``"terminal"`` (its
+        value is 0, as the official code does and as the time-aware setting of Pardo et al. (2018), which the
+        paper's time feature follows, prescribes)
     :param backend: update backend, ``"auto"``, ``"fused"`` or ``"autograd"``
     :param num_threads: torch threads during learning
     :param stats_window_size: episodes averaged in the rollout logs
@@ -88,6 +92,7 @@ class StreamSARSA(StreamQ):
         normalize_observations: bool = True,
         scale_rewards: bool = True,
         time_feature: bool | str = False,
+        timeout: str = "bootstrap",
         backend: str = "auto",
         num_threads: int | None = 1,
         stats_window_size: int = 100,
@@ -118,6 +123,7 @@ class StreamSARSA(StreamQ):
             normalize_observations=normalize_observations,
             scale_rewards=scale_rewards,
             time_feature=time_feature,
+            timeout=timeout,
             backend=backend,
             num_threads=num_threads,
             stats_window_size=stats_window_size,
