@@ -92,6 +92,10 @@ def test_cnn_policies_pick_the_paper_networks() -> None:
         assert policy.q_net(torch.zeros(1, *space.shape)).shape == (1, 3)
         conv = next(m for m in policy.q_net.modules() if isinstance(m, nn.Conv2d))
         assert torch.count_nonzero(conv.weight) < 0.2 * conv.weight.numel()  # SparseInit on the convolutions too
+    # the official scripts' Atari network: flatten(256) → FC 256 → head, without the FC 128 of App. F
+    official = AtariPolicy(atari_space, actions, schedule, net_arch=[])
+    linears = [m for m in official.q_net.modules() if isinstance(m, nn.Linear)]
+    assert [(m.in_features, m.out_features) for m in linears] == [(256, 256), (256, 3)]
 
 
 def test_greedy_predict_breaks_ties_to_lowest_action() -> None:

@@ -178,7 +178,12 @@ class MinAtarPolicy(StreamQPolicy):
 
 
 class AtariPolicy(StreamQPolicy):
-    """Stream Q policy for ``(4, 84, 84)`` Atari frames: ``AtariCNN`` (3 convs → FC 256) → FC 128 → head."""
+    """
+    Stream Q policy for ``(4, 84, 84)`` Atari frames: ``AtariCNN`` (3 convs → FC 256) → FC 128 → head, the
+    literal reading of the paper's App. F ("a fully connected layer with 256 hidden units and another one with
+    128 hidden units"). The official scripts build flatten(256) → FC 256 → head: ``net_arch=[]`` gives that
+    network (the default follows the paper's text, the reference this package transcribes).
+    """
 
     def __init__(
         self, observation_space: spaces.Space, action_space: spaces.Space, lr_schedule: Schedule, **kwargs: Any
