@@ -161,3 +161,33 @@ def test_the_learner_trusts_its_kept_results_only_while_no_callback_runs(backend
     assert seen == [False] * 20 and model.learner is not None and model.learner.external_writes
     model.learn(20, callback=CountSteps(), reset_num_timesteps=False, log_interval=None)
     assert seen[20:] == [True] * 20
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_overshoot_diagnostic_is_logged(tmp_path: Path, name: str, backend: str) -> None:
+    """``overshoot_info=True``: every update is checked and the fraction is logged (off by default)."""
+    cls, env_id, kwargs = CASES[name]
+    model = cls("MlpPolicy", gym.make(env_id), seed=0, backend=backend, overshoot_info=True, **kwargs)
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    model.learn(300, log_interval=10_000)
+    header, row = (tmp_path / "progress.csv").read_text().splitlines()[:2]
+    fraction = float(row.split(",")[header.split(",").index("train/overshoot_fraction")])
+    assert 0.0 <= fraction <= 0.05  # ObGD: δ keeps its sign after almost every update
+    plain = make(name, backend)
+    plain.learn(50, log_interval=None)
+    assert plain._overshoot_counts == [0, 0]
+
+
+def test_overshooting_is_rare_with_obgd_and_common_without() -> None:
+    """The diagnostic sees what ObGD prevents: plain SGD at α = 0.5 overshoots on CartPole, ObGD almost never."""
+    counts = {}
+    for optimizer in ("ObGD", "SGD"):
+        model = StreamQ(
+            "MlpPolicy", "CartPole-v1", seed=0, optimizer=optimizer, learning_rate=1.0 if optimizer == "ObGD" else 0.5,
+            overshoot_info=True,
+        )  # fmt: skip
+        model.learn(2000, log_interval=None)
+        checked, overshot = model._overshoot_counts
+        assert checked == 2000
+        counts[optimizer] = overshot / checked
+    assert counts["ObGD"] <= 0.01 < 0.05 <= counts["SGD"], counts

@@ -90,6 +90,9 @@ class StreamAlgorithm(BaseAlgorithm):
         terminal observation is bootstrapped from, as for any state that is not terminal) or ``"terminal"`` (its
         value is 0, as the official code does and as the time-aware setting of Pardo et al. (2018), which the
         paper's time feature follows, prescribes)
+    :param overshoot_info: log ``train/overshoot_fraction``, the fraction of updates after which the error δ,
+        recomputed on the same transition with the new weights, has the opposite sign (the official code's
+        ``--overshooting_info``; costs the forward passes of the recomputation)
     :param backend: ``"auto"`` (fused kernel when the network is supported, autograd otherwise),
         ``"fused"`` (raise if unsupported) or ``"autograd"``
     :param num_threads: torch threads during ``learn`` (1: single samples gain nothing from more)
@@ -124,6 +127,7 @@ class StreamAlgorithm(BaseAlgorithm):
         scale_rewards: bool = True,
         time_feature: bool | str = "auto",
         timeout: str = "bootstrap",
+        overshoot_info: bool = False,
         backend: str = "auto",
         num_threads: int | None = 1,
         stats_window_size: int = 100,
@@ -178,6 +182,9 @@ class StreamAlgorithm(BaseAlgorithm):
         self.scale_rewards = scale_rewards
         self.time_feature = time_feature
         self.timeout = timeout
+        self.overshoot_info = overshoot_info
+        #: updates checked for overshooting and those that overshot, since the last log dump
+        self._overshoot_counts = [0, 0]
         self.backend = backend
         self.num_threads = num_threads
         #: the reward scaling statistics and return trace (saved with the model)
@@ -389,7 +396,13 @@ class StreamAlgorithm(BaseAlgorithm):
         cast(StreamOptimizer, self.policy.optimizer).reset_traces()
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "learner", "_statistics_count", "_statistics_sums"]
+        return [
+            *super()._excluded_save_params(),
+            "learner",
+            "_statistics_count",
+            "_statistics_sums",
+            "_overshoot_counts",
+        ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "policy.optimizer"], []
@@ -556,6 +569,18 @@ class StreamAlgorithm(BaseAlgorithm):
         """
         for key, value in means.items():
             self.logger.record(f"train/{key}", value)
+        checked, overshot = self._overshoot_counts
+        if checked:
+            self.logger.record("train/overshoot_fraction", overshot / checked)
+        self._overshoot_counts = [0, 0]
+
+    def _count_overshoot(self, delta: float, delta_after: float) -> None:
+        """
+        Count one update for ``train/overshoot_fraction``: it overshot when the error recomputed with the new
+        weights, ``delta_after``, has the sign opposite to the error of the update, ``delta``.
+        """
+        self._overshoot_counts[0] += 1
+        self._overshoot_counts[1] += delta * delta_after < 0.0
 
     def dump_logs(self) -> None:
         """Write the logs: episodes, speed, per-update statistics (also called by ``LogEveryNTimesteps``)."""
@@ -697,6 +722,13 @@ def _arriving_inputs(
     next_obs = normalize(info["terminal_observation"][None], "environment (terminal observation)")
     terminated = timeout == "terminal" or not info.get("TimeLimit.truncated", False)
     return next_obs, terminated, normalize(new_obs)
+
+
+@torch.no_grad()
+def network_values(network: torch.nn.Module, x: np.ndarray) -> np.ndarray:
+    """The outputs of ``network`` for one network input ``x`` (shape ``(1, ...)``), with the current weights."""
+    device = next(network.parameters()).device
+    return network(torch.as_tensor(x, device=device))[0].cpu().numpy()
 
 
 def sign(x: float) -> float:

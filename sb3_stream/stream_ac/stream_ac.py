@@ -55,6 +55,9 @@ class StreamAC(StreamAlgorithm):
         terminal observation is bootstrapped from, as for any state that is not terminal) or ``"terminal"`` (its
         value is 0, as the official code does and as the time-aware setting of Pardo et al. (2018), which the
         paper's time feature follows, prescribes)
+    :param overshoot_info: log ``train/overshoot_fraction``, the fraction of updates after which the error δ,
+        recomputed on the same transition with the new weights, has the opposite sign (the official code's
+        ``--overshooting_info``; costs the forward passes of the recomputation)
     :param backend: update backend, ``"auto"``, ``"fused"`` or ``"autograd"``
     :param num_threads: torch threads during learning
     :param stats_window_size: episodes averaged in the rollout logs
@@ -94,6 +97,7 @@ class StreamAC(StreamAlgorithm):
         scale_rewards: bool = True,
         time_feature: bool | str = "auto",
         timeout: str = "bootstrap",
+        overshoot_info: bool = False,
         backend: str = "auto",
         num_threads: int | None = 1,
         stats_window_size: int = 100,
@@ -126,6 +130,7 @@ class StreamAC(StreamAlgorithm):
             scale_rewards=scale_rewards,
             time_feature=time_feature,
             timeout=timeout,
+            overshoot_info=overshoot_info,
             backend=backend,
             num_threads=num_threads,
             stats_window_size=stats_window_size,
@@ -177,6 +182,15 @@ class StreamAC(StreamAlgorithm):
         if not is_finite(info.delta, info.trace_norm):
             self._raise_divergence(info.delta, info.trace_norm)
         self._n_updates += 1
+        if self.overshoot_info:
+            self._count_overshoot(info.delta, self._td_error(obs, reward, next_obs, terminated))
+
+    @torch.no_grad()
+    def _td_error(self, obs: np.ndarray, reward: float, next_obs: np.ndarray, terminated: bool) -> float:
+        """``δ = R + γ v̂(S′) − v̂(S)`` with the current weights."""
+        critic_value = self.policy.critic_value
+        v_next = 0.0 if terminated else float(critic_value(torch.as_tensor(next_obs, device=self.device)))
+        return reward + self.gamma * v_next - float(critic_value(torch.as_tensor(obs, device=self.device)))
 
     def _record_step_statistics(self, means: dict[str, float]) -> None:
         if isinstance(self.action_space, spaces.Box) and "entropy" in means:

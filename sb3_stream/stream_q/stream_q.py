@@ -37,7 +37,7 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from stable_baselines3.common.utils import LinearSchedule
 
-from sb3_stream.common.base import StreamAlgorithm, is_finite
+from sb3_stream.common.base import StreamAlgorithm, is_finite, network_values
 from sb3_stream.common.learner import ValueLearner
 from sb3_stream.common.utils import DivergenceError
 from sb3_stream.learners import make_value_learner
@@ -91,6 +91,9 @@ class StreamQ(StreamAlgorithm):
         terminal observation is bootstrapped from, as for any state that is not terminal) or ``"terminal"`` (its
         value is 0, as the official code does and as the time-aware setting of Pardo et al. (2018), which the
         paper's time feature follows, prescribes)
+    :param overshoot_info: log ``train/overshoot_fraction``, the fraction of updates after which the error δ,
+        recomputed on the same transition with the new weights, has the opposite sign (the official code's
+        ``--overshooting_info``; costs the forward passes of the recomputation)
     :param backend: update backend, ``"auto"``, ``"fused"`` or ``"autograd"``
     :param num_threads: torch threads during learning
     :param stats_window_size: episodes averaged in the rollout logs
@@ -137,6 +140,7 @@ class StreamQ(StreamAlgorithm):
         scale_rewards: bool = True,
         time_feature: bool | str = False,
         timeout: str = "bootstrap",
+        overshoot_info: bool = False,
         backend: str = "auto",
         num_threads: int | None = 1,
         stats_window_size: int = 100,
@@ -180,6 +184,7 @@ class StreamQ(StreamAlgorithm):
             scale_rewards=scale_rewards,
             time_feature=time_feature,
             timeout=timeout,
+            overshoot_info=overshoot_info,
             backend=backend,
             num_threads=num_threads,
             stats_window_size=stats_window_size,
@@ -267,6 +272,14 @@ class StreamQ(StreamAlgorithm):
         if not is_finite(info.delta, info.trace_norm):
             self._raise_divergence(info.delta, info.trace_norm)
         self._n_updates += 1
+        if self.overshoot_info:  # δ again, the target included, with the new weights
+            q_now, q_next_now = network_values(self.policy.q_net, obs), network_values(self.policy.q_net, next_obs)
+            bootstrap = 0.0 if terminated else self._bootstrap_value(q_next_now)
+            self._count_overshoot(info.delta, reward + self.gamma * bootstrap - float(q_now[index]))
+
+    def _bootstrap_value(self, q_next: np.ndarray) -> float:
+        """The bootstrap of a recomputed target: ``max_a q̂(S′, a)``."""
+        return float(np.max(q_next))
 
     def _record_step_statistics(self, means: dict[str, float]) -> None:
         self.logger.record("rollout/exploration_rate", self.exploration_rate)

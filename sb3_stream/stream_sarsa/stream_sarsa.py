@@ -56,6 +56,9 @@ class StreamSARSA(StreamQ):
         terminal observation is bootstrapped from, as for any state that is not terminal) or ``"terminal"`` (its
         value is 0, as the official code does and as the time-aware setting of Pardo et al. (2018), which the
         paper's time feature follows, prescribes)
+    :param overshoot_info: log ``train/overshoot_fraction``, the fraction of updates after which the error δ,
+        recomputed on the same transition with the new weights, has the opposite sign (the official code's
+        ``--overshooting_info``; costs the forward passes of the recomputation)
     :param backend: update backend, ``"auto"``, ``"fused"`` or ``"autograd"``
     :param num_threads: torch threads during learning
     :param stats_window_size: episodes averaged in the rollout logs
@@ -73,6 +76,8 @@ class StreamSARSA(StreamQ):
     watkins_cut: ClassVar[bool] = False
     #: the action chosen for the next step (with its non-greedy flag) by the last update, if any
     _next_action: tuple[int, bool] | None = None
+    #: A′ of the last bootstrapped target
+    _bootstrap_action: int = 0
 
     def __init__(
         self,
@@ -93,6 +98,7 @@ class StreamSARSA(StreamQ):
         scale_rewards: bool = True,
         time_feature: bool | str = False,
         timeout: str = "bootstrap",
+        overshoot_info: bool = False,
         backend: str = "auto",
         num_threads: int | None = 1,
         stats_window_size: int = 100,
@@ -124,6 +130,7 @@ class StreamSARSA(StreamQ):
             scale_rewards=scale_rewards,
             time_feature=time_feature,
             timeout=timeout,
+            overshoot_info=overshoot_info,
             backend=backend,
             num_threads=num_threads,
             stats_window_size=stats_window_size,
@@ -158,4 +165,9 @@ class StreamSARSA(StreamQ):
         next_action = self._epsilon_greedy(q_next)
         if not done:
             self._next_action = next_action
+        self._bootstrap_action = next_action[0]
         return float(q_next[next_action[0]])
+
+    def _bootstrap_value(self, q_next: np.ndarray) -> float:
+        """The bootstrap of a recomputed target: ``q̂(S′, A′)`` for the ``A′`` of the update."""
+        return float(q_next[self._bootstrap_action])

@@ -45,7 +45,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, unwrap_vec_normalize
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 
-from sb3_stream.common.base import StreamAlgorithm, is_finite
+from sb3_stream.common.base import StreamAlgorithm, is_finite, network_values
 from sb3_stream.common.learner import ValueLearner
 from sb3_stream.common.normalize import NonFiniteInputError
 from sb3_stream.learners import make_value_learner
@@ -157,6 +157,9 @@ class StreamTD(StreamAlgorithm):
         terminal observation is bootstrapped from, as for any state that is not terminal) or ``"terminal"`` (its
         value is 0, as the official code does and as the time-aware setting of Pardo et al. (2018), which the
         paper's time feature follows, prescribes)
+    :param overshoot_info: log ``train/overshoot_fraction``, the fraction of updates after which the error δ,
+        recomputed on the same transition with the new weights, has the opposite sign (the official code's
+        ``--overshooting_info``; costs the forward passes of the recomputation)
     :param backend: update backend, ``"auto"``, ``"fused"`` or ``"autograd"``
     :param num_threads: torch threads during learning
     :param stats_window_size: episodes averaged in the rollout logs
@@ -197,6 +200,7 @@ class StreamTD(StreamAlgorithm):
         scale_rewards: bool = True,
         time_feature: bool | str = False,
         timeout: str = "bootstrap",
+        overshoot_info: bool = False,
         backend: str = "auto",
         num_threads: int | None = 1,
         stats_window_size: int = 100,
@@ -235,6 +239,7 @@ class StreamTD(StreamAlgorithm):
             scale_rewards=scale_rewards,
             time_feature=time_feature,
             timeout=timeout,
+            overshoot_info=overshoot_info,
             backend=backend,
             num_threads=num_threads,
             stats_window_size=stats_window_size,
@@ -323,6 +328,10 @@ class StreamTD(StreamAlgorithm):
             self._raise_divergence(info.delta, info.trace_norm)
         self.last_prediction = (target - info.delta) * self._cumulant_scale()
         self._n_updates += 1
+        if self.overshoot_info:
+            v_next = 0.0 if terminated else float(network_values(self.policy.q_net, next_obs)[0])
+            delta_after = reward + self.gamma * v_next - float(network_values(self.policy.q_net, obs)[0])
+            self._count_overshoot(info.delta, delta_after)
 
     def learn(
         self: SelfStreamTD,
