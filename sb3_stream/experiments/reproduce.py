@@ -152,6 +152,13 @@ def _algo(suite: Suite, config: str) -> str:
     return next((e.algo or e.config) for e in suite.entries if e.config == config)
 
 
+def _label(suite: Suite, config: str) -> str:
+    """The algorithm of ``config``, with the settings that differ from its zoo entry."""
+    entry = next(e for e in suite.entries if e.config == config)
+    settings = ", ".join(f"{key}={value!r}" for key, value in entry.hyperparams.items())
+    return f"{entry.algo or entry.config} ({settings})" if settings else entry.algo or entry.config
+
+
 def _run_seconds(results: Path, row: FinalRow) -> float:
     """The summed training time of the finished runs of ``row`` (from their ``DONE`` markers)."""
     total = 0.0
@@ -193,21 +200,34 @@ def write_report(
             mark = notes.setdefault(paper[1], len(notes) + 1)
             cell = f"{paper[0]:.0f} [{mark}]"
             if row.mean == row.mean and row.mean < paper[0]:
-                below.append(f"{row.env_id} ({algo}): {_number(row.mean)} against {paper[0]:.0f}")
+                below.append(f"{row.env_id}, {_label(suite, row.config)}: {_number(row.mean)} against {paper[0]:.0f}")
         hours = _run_seconds(results, row) / 3600.0
         lines.append(
-            f"| {row.env_id} | {algo} | {budgets.get(row.config, 0):,} | {row.n_runs} ({row.done}) | "
+            f"| {row.env_id} | {_label(suite, row.config)} | {budgets.get(row.config, 0):,} | "
+            f"{row.n_runs} ({row.done}) | "
             f"{_number(row.mean)} | [{_number(row.ci_low)}, {_number(row.ci_high)}] | {cell} | {hours:.2f} h |"
         )
     lines += ["", *(f"[{i}] {source}" for source, i in notes.items())]
     if below:
         lines += [
             "",
-            "Below the paper's value (at a smaller budget than the paper's unless stated): " + "; ".join(below),
+            "Below the paper's value (at a smaller budget than the paper's): " + "; ".join(below),
         ]
-    lines += ["", f"Wall time of the last `reproduce` call: {wall_seconds / 3600.0:.2f} h.", ""]
+    lines += ["", f"Wall time of the `reproduce` calls that ran the suite: {wall_seconds / 3600.0:.2f} h.", ""]
     lines += [f"![{figure}]({figure})" for figure in figures]
     return "\n".join(lines) + "\n"
+
+
+def _add_wall_time(results: Path, seconds: float) -> float:
+    """Add this call's wall time to the suite's total (kept in the results folder); return the total."""
+    path = results / "reproduce_wall_time.json"
+    try:
+        total = float(json.loads(path.read_text())["seconds"])
+    except (OSError, ValueError, KeyError):
+        total = 0.0
+    total += seconds
+    path.write_text(json.dumps({"seconds": round(total, 1)}))
+    return total
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -243,7 +263,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         retry_failed=args.retry_failed,
         command=" ".join(["python -m sb3_stream.experiments.reproduce", *(argv if argv is not None else sys.argv[1:])]),
     )
-    wall = time.time() - start
+    wall = _add_wall_time(results, time.time() - start)
     plots = results / "plots"
     written = make_plots(results, plots)
     report_dir = Path(args.report_dir)
@@ -251,9 +271,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     figures = []
     for path in written["curves"] + written["bars"]:
         if path.suffix == ".png":
-            target = report_dir / f"{args.suite}_{path.name}"
+            name = "final_returns.png" if path in written["bars"] else path.name
+            target = report_dir / f"{args.suite}_{name}"
             shutil.copyfile(path, target)
             figures.append(target.name)
+    for path in written["tables"]:
+        if path.suffix == ".csv":
+            shutil.copyfile(path, report_dir / f"{args.suite}_final_returns.csv")
     rows = final_table(load_results(results))
     report = report_dir / f"{args.suite}.md"
     report.write_text(write_report(args.suite, suite, rows, results, figures, wall))
