@@ -1,8 +1,9 @@
 """
 One-command reproductions of the paper's experiments, with a report next to the paper's numbers.
 
-``python -m sb3_stream.experiments.reproduce --suite mujoco|minatar|dmc|stream_barrier|timeout [--steps N] [--seeds K]
-[--results DIR] [--report-dir docs/reproduction] [--address ADDRESS] [--num-cpus N] [--dry-run]``
+``python -m sb3_stream.experiments.reproduce --suite mujoco|minatar|minatar_official|dmc|stream_barrier|timeout
+[--steps N] [--seeds K] [--results DIR] [--report-dir docs/reproduction] [--address ADDRESS] [--num-cpus N]
+[--dry-run]``
 
 A suite is a grid of the Ray sweep (:mod:`sb3_stream.experiments.sweep`: a private local Ray by default, one run per
 core, resumable: re-running the command skips finished runs and resumes interrupted ones from their checkpoints).
@@ -103,6 +104,23 @@ SUITES: dict[str, Suite] = {
         paper={
             ("Hopper-v4", "stream_ac"): (2173.0, OFFICIAL_FIGURE),
         },
+    ),
+    "minatar_official": Suite(
+        "Stream Q(λ) on MinAtar Breakout with the package's defaults (the paper's text: ε reaches 0.01 at 5% of the "
+        "steps, the trace cut before a non-greedy step's update) and with the official MinAtar script's settings, "
+        'one at a time and together: ε over 20% of the steps, and `trace_cut="after_update"`.',
+        (
+            Entry("stream_q", ("MinAtar/Breakout-v1",), 2_000_000),
+            Entry("stream_q-eps_20pct", ("MinAtar/Breakout-v1",), 2_000_000, "stream_q", {"exploration_fraction": 0.2}),
+            Entry("stream_q-cut_after", ("MinAtar/Breakout-v1",), 2_000_000, "stream_q", {"trace_cut": "after_update"}),
+            Entry(
+                "stream_q-official",
+                ("MinAtar/Breakout-v1",),
+                2_000_000,
+                "stream_q",
+                {"exploration_fraction": 0.2, "trace_cut": "after_update"},
+            ),
+        ),
     ),
     "stream_barrier": Suite(
         "The stream barrier (paper Fig. 2): Stream AC vs PPO1 and classic AC on Hopper; Stream Q vs DQN1 and classic "
