@@ -389,7 +389,6 @@ class StreamAlgorithm(BaseAlgorithm):
         self.learner_backend = self.learner.backend
         if self.verbose >= 1:
             print(f"{type(self).__name__}: {self.learner_backend} update backend ({reason})")
-        self._backend_reason = reason
 
     def _reset_traces(self) -> None:
         """Zero every eligibility trace (episode boundary outside the learn loop, e.g. env reset)."""

@@ -16,6 +16,7 @@ import torch
 from gymnasium import spaces
 from torch import nn
 
+from sb3_stream.common.base import sign
 from sb3_stream.common.learner import S_COUNT, ACLearner, ActionDraws, ACUpdateInfo, ValueLearner, ValueUpdateInfo
 from sb3_stream.common.optim import StreamOptimizer
 from sb3_stream.common.utils import DivergenceError
@@ -219,8 +220,7 @@ class AutogradACLearner(ACLearner):
         # One backward: the actor and critic share no parameters, so p.grad holds ∇_w v̂(S) for the
         # critic and ∇_θ(log π(A|S) + τ sign(δ) H) for the actor.
         self.policy.optimizer.zero_grad(set_to_none=True)
-        sign = (delta > 0.0) - (delta < 0.0)
-        (v + log_prob + self.entropy_coef * sign * entropy).backward()
+        (v + log_prob + self.entropy_coef * sign(delta) * entropy).backward()
         if not math.isfinite(delta):
             return ACUpdateInfo(delta, entropy_value, math.nan, math.nan, math.nan)
         # z ← γλz + ∇…; w ← w + α_eff δ z (ObGD with κ_π for θ, κ_v for w); z ← 0 at episode end
