@@ -1,7 +1,7 @@
 """
 One-command reproductions of the paper's experiments, with a report next to the paper's numbers.
 
-``python -m sb3_stream.experiments.reproduce --suite mujoco|minatar|minatar_official|dmc|stream_barrier|timeout
+``python -m sb3_stream.experiments.reproduce --suite mujoco|minatar|minatar_official|dmc|atari|stream_barrier|timeout
 [--steps N] [--seeds K] [--results DIR] [--report-dir docs/reproduction] [--address ADDRESS] [--num-cpus N]
 [--dry-run]``
 
@@ -121,6 +121,14 @@ SUITES: dict[str, Suite] = {
                 {"exploration_fraction": 0.2, "trace_cut": "after_update"},
             ),
         ),
+    ),
+    "atari": Suite(
+        "Stream Q(λ) on Atari Breakout (paper Fig. 2, 6 and 10: 50M steps). One seed at 1M steps by default: a check "
+        "that the pixel pipeline learns (the paper's value is at 50 times the budget), and the run compared before and "
+        "after a change to the observation path.",
+        (Entry("stream_q", ("ALE/Breakout-v5",), 1_000_000),),
+        seeds=1,
+        paper={("ALE/Breakout-v5", "stream_q"): (225.0, OFFICIAL_FIGURE + ", at 50M steps")},
     ),
     "stream_barrier": Suite(
         "The stream barrier (paper Fig. 2): Stream AC vs PPO1 and classic AC on Hopper; Stream Q vs DQN1 and classic "
