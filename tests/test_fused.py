@@ -27,8 +27,10 @@ from sb3_stream.common.layers import LayerNormLeakyReLU, LeakyReLU
 from sb3_stream.common.learner import S_COUNT, ActionDraws
 from sb3_stream.common.optim import TRACE_KEY, AdaptiveObGD, ObGD, TraceAdam
 from sb3_stream.common.utils import DivergenceError
+from sb3_stream.fused import layout
+from sb3_stream.fused.blas import GEMM_VARIABLE, PROVIDERS
 from sb3_stream.fused.layout import GAUSSIAN, I_C, N_WMAX, SAFE_WEIGHT
-from sb3_stream.fused.learners import FusedACLearner, FusedValueLearner, fused_available
+from sb3_stream.fused.learners import FusedACLearner, FusedValueLearner, fused_available, load_kernels
 from sb3_stream.fused.network import UnsupportedNetwork, leaf_modules
 from sb3_stream.learners import AutogradACLearner, AutogradValueLearner, make_ac_learner, make_value_learner
 
@@ -568,8 +570,56 @@ def test_minatar_q_adaptive_matches_autograd() -> None:
     _run_value(_minatar_q(), (4, 10, 10), 3, AdaptiveObGD, n_steps=300)
 
 
-def test_atari_q_matches_autograd() -> None:
-    _run_value(_atari_q(), (4, 84, 84), 4, n_steps=60, kink_guard=True)
+def _gemm_providers() -> list[str]:
+    from sb3_stream.fused.blas import GemmUnavailable, _find
+
+    if not fused_available():
+        return ["none"]
+    available = []
+    for name in PROVIDERS:
+        try:
+            _find(name, load_kernels().gemm_product)
+        except GemmUnavailable:
+            continue
+        available.append(name)
+    return available
+
+
+@pytest.mark.parametrize("provider", _gemm_providers())
+def test_atari_q_matches_autograd(provider: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """1,000 updates of the paper's Atari network, its two large convolutions through each BLAS found (or none)."""
+    monkeypatch.setenv(GEMM_VARIABLE, provider)
+    network = _atari_q()
+    learner = FusedValueLearner(network, ObGD(network.parameters()), 4, (4, 84, 84))
+    assert learner._net.gemm == provider
+    assert [int(net[r + layout.R_GEMM]) for net in [learner._net.program.net] for r in _conv_records(net)] == [1, 1, 0]
+    _run_value(_atari_q(), (4, 84, 84), 4, n_steps=1000, kink_guard=True)
+
+
+def _conv_records(net: np.ndarray) -> list[int]:
+    records = (int(net[layout.H_REC]) + i * layout.RECORD for i in range(int(net[layout.H_NLAYERS])))
+    return [r for r in records if net[r + layout.R_KIND] == layout.CONV2D]
+
+
+def test_gemm_provider_choice(monkeypatch: pytest.MonkeyPatch) -> None:
+    from sb3_stream.fused.blas import GemmUnavailable, sgemm
+
+    product = load_kernels().gemm_product
+    monkeypatch.setenv(GEMM_VARIABLE, "none")
+    assert sgemm(product) == (0, "none")
+    monkeypatch.setenv(GEMM_VARIABLE, "openblas64")
+    with pytest.raises(GemmUnavailable, match="SB3_STREAM_GEMM='openblas64': expected one of mkl, scipy, none"):
+        sgemm(product)
+    monkeypatch.delenv(GEMM_VARIABLE)
+    address, provider = sgemm(product)
+    assert provider == _gemm_providers()[0] and (address != 0) == (provider != "none")
+    if address:  # the kernels' call computes row-major products, transposes included
+        rng = np.random.default_rng(1)
+        a = rng.standard_normal((6, 9)).astype(np.float32)
+        b = rng.standard_normal((9, 4)).astype(np.float32)
+        c = np.full((6, 4), np.nan, dtype=np.float32)  # β = 0: what C held is never read
+        product(address, a, b, c)
+        np.testing.assert_allclose(c, a @ b, rtol=1e-5, atol=1e-5)
 
 
 def test_value_matches_package_autograd_learner() -> None:

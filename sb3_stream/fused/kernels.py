@@ -41,6 +41,7 @@ from typing import Any
 
 import numba
 import numpy as np
+from llvmlite import ir
 from numba import carray, types
 from numba.core.dispatcher import Dispatcher
 from numba.extending import intrinsic
@@ -60,7 +61,9 @@ from sb3_stream.fused.layout import (
     BAD_NORM,
     BAD_WEIGHTS,
     CONV2D,
+    FREE,
     GAUSSIAN,
+    H_GEMM,
     H_GRAD,
     H_HP,
     H_IN,
@@ -74,6 +77,7 @@ from sb3_stream.fused.layout import (
     H_REC,
     H_SLOT,
     H_WS,
+    HEADER,
     HP_BC,
     HP_BETA2,
     HP_DECAY,
@@ -111,6 +115,7 @@ from sb3_stream.fused.layout import (
     R_B,
     R_C,
     R_CONST,
+    R_GEMM,
     R_GIN,
     R_H,
     R_HO,
@@ -184,6 +189,81 @@ def _pointer_typer(dtype: Any) -> Callable[[Any, Any], Any]:
 _f32_ptr: Any = intrinsic(_pointer_typer(types.float32))
 _f64_ptr: Any = intrinsic(_pointer_typer(types.float64))
 
+
+def _sgemm_typer(
+    typingctx: Any,
+    fn: Any,
+    transa: Any,
+    transb: Any,
+    m: Any,
+    n: Any,
+    k: Any,
+    alpha: Any,
+    a: Any,
+    lda: Any,
+    b: Any,
+    ldb: Any,
+    beta: Any,
+    c: Any,
+    ldc: Any,
+) -> Any:
+    """
+    ``_sgemm_call(fn, transa, transb, m, n, k, alpha, a, lda, b, ldb, beta, c, ldc)``: a call of the Fortran
+    ``sgemm`` at address ``fn`` (column-major ``c = alpha·op(a)·op(b) + beta·c``; ``transa`` / ``transb`` are the
+    character codes of ``'N'`` / ``'T'``, ``a``, ``b``, ``c`` addresses, the rest integers and float32 scalars passed
+    by reference as Fortran requires).
+    """
+    ints = (fn, transa, transb, m, n, k, a, lda, b, ldb, c, ldc)
+    if not all(isinstance(t, types.Integer) for t in ints) or not all(
+        isinstance(t, types.Float) for t in (alpha, beta)
+    ):
+        return None
+    signature = types.void(fn, transa, transb, m, n, k, alpha, a, lda, b, ldb, beta, c, ldc)
+
+    def codegen(context: Any, builder: Any, sig: Any, args: Any) -> Any:
+        i8, i32, f32 = ir.IntType(8), ir.IntType(32), ir.FloatType()
+        ptr8, ptr32, ptrf = i8.as_pointer(), i32.as_pointer(), f32.as_pointer()
+        fnty = ir.FunctionType(
+            ir.VoidType(), [ptr8, ptr8, ptr32, ptr32, ptr32, ptrf, ptrf, ptr32, ptrf, ptr32, ptrf, ptrf, ptr32]
+        )
+
+        def by_reference(ty: Any, value: Any) -> Any:
+            slot = builder.alloca(ty)
+            builder.store(value, slot)
+            return slot
+
+        def integer(value: Any) -> Any:
+            return by_reference(i32, builder.trunc(value, i32))
+
+        def scalar(value: Any, ty: Any) -> Any:
+            return by_reference(f32, builder.fptrunc(value, f32) if ty != types.float32 else value)
+
+        builder.call(
+            builder.inttoptr(args[0], fnty.as_pointer()),
+            [
+                by_reference(i8, builder.trunc(args[1], i8)),
+                by_reference(i8, builder.trunc(args[2], i8)),
+                integer(args[3]),
+                integer(args[4]),
+                integer(args[5]),
+                scalar(args[6], sig.args[6]),
+                builder.inttoptr(args[7], ptrf),
+                integer(args[8]),
+                builder.inttoptr(args[9], ptrf),
+                integer(args[10]),
+                scalar(args[11], sig.args[11]),
+                builder.inttoptr(args[12], ptrf),
+                integer(args[13]),
+            ],
+        )
+        return context.get_dummy_value()
+
+    return signature, codegen
+
+
+_sgemm_call: Any = intrinsic(_sgemm_typer)
+
+
 #: length of the float32 partial sums of the trace norms (summed in float64 across chunks)
 _CHUNK = 512
 
@@ -225,6 +305,49 @@ def _fill(y_addr: int, value: np.float32, n: int) -> None:
     y = _f32(y_addr, n)
     for i in range(n):
         y[i] = value
+
+
+#: character codes of the sgemm arguments ``transa`` / ``transb``
+_NO_TRANSPOSE = 78  # "N"
+_TRANSPOSE = 84  # "T"
+
+
+@_jit(inline=True)
+def _gemm(
+    net: np.ndarray,
+    ta: bool,
+    tb: bool,
+    m: int,
+    n: int,
+    k: int,
+    a_a: int,
+    lda: int,
+    b_a: int,
+    ldb: int,
+    c_a: int,
+    ldc: int,
+) -> None:
+    """
+    Row-major ``C = op(A)·op(B)`` (``m×n``, inner size ``k``; ``ta`` / ``tb``: A / B transposed; ``lda``, ``ldb``,
+    ``ldc``: row strides) through the program's sgemm, as the column-major ``Cᵀ = op(B)ᵀ·op(A)ᵀ``. C is only
+    written (β = 0).
+    """
+    _sgemm_call(
+        net[H_GEMM],
+        _TRANSPOSE if tb else _NO_TRANSPOSE,
+        _TRANSPOSE if ta else _NO_TRANSPOSE,
+        n, m, k, np.float32(1.0), b_a, ldb, a_a, lda, np.float32(0.0), c_a, ldc,
+    )  # fmt: skip
+
+
+@_jit("void(int64, float32[:, ::1], float32[:, ::1], float32[:, ::1])")
+def gemm_product(address: int, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> None:
+    """``c = a @ b`` through the sgemm at ``address`` as the kernels call it (to check a provider)."""
+    net = np.zeros(HEADER, dtype=np.int64)
+    net[H_GEMM] = address
+    m, k = a.shape
+    n = b.shape[1]
+    _gemm(net, False, False, m, n, k, a.ctypes.data, k, b.ctypes.data, n, c.ctypes.data, n)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -698,7 +821,13 @@ def _conv_forward(net: np.ndarray, base: int, r: int) -> None:
     y_a = _ws(net, base + net[r + R_OUT])
     y = _f32(y_a, c_out * n_p)
     w_a = _paddr(net, net[r + R_W], P_W)
-    if rows:
+    if net[H_GEMM] != 0 and net[r + R_GEMM]:
+        # Y = W Rᵀ (patches as rows) or Y = W P (patches as columns)
+        if rows:
+            _gemm(net, False, True, c_out, n_p, n_k, w_a, n_k, p_a, n_k, y_a, n_p)
+        else:
+            _gemm(net, False, False, c_out, n_p, n_k, w_a, n_k, p_a, n_p, y_a, n_p)
+    elif rows:
         # one dot product per (o, p) over the patch axis
         if c_out * n_k <= _L1_FLOATS:  # the kernel stays in L1: read each patch once
             for p in range(n_p):
@@ -752,6 +881,19 @@ def _conv_gradients(net: np.ndarray, base: int, r: int) -> None:
         for p in range(n_p):
             s += d[o * n_p + p]
         gb[o] = s
+    if net[H_GEMM] != 0 and net[r + R_GEMM]:
+        # rows: gW = d R, gR = dᵀ W; columns: gW = d Pᵀ, gP = Wᵀ d
+        if rows:
+            _gemm(net, False, False, c_out, n_k, n_p, d_a, n_p, p_a, n_k, gw_a, n_k)
+        else:
+            _gemm(net, False, True, c_out, n_k, n_p, d_a, n_p, p_a, n_p, gw_a, n_k)
+        if net[r + R_GIN]:
+            if rows:
+                _gemm(net, True, False, n_p, n_k, c_out, d_a, n_p, w_a, n_k, gp_a, n_k)
+            else:
+                _gemm(net, True, False, n_k, n_p, c_out, w_a, n_k, d_a, n_p, gp_a, n_p)
+            _scatter_patches(net, r, gp_a)
+        return
     if rows:
         # gW_o = Σ_p d[o, p] R_p ; gR_p = Σ_o d[o, p] W_o
         _fill(gw_a, np.float32(0.0), c_out * n_k)
@@ -890,7 +1032,12 @@ def _leaky_backward(net: np.ndarray, base: int, r: int) -> None:
 
 @_jit(f"void({_NET})")
 def _zero_grad(net: np.ndarray) -> None:
-    _fill(_ws(net, net[H_GRAD]), np.float32(0.0), net[H_SLOT])
+    """Zero the gradients of the layer outputs (all the backward pass adds to; not the aux regions)."""
+    grad = net[H_GRAD]
+    for layer in range(net[H_NLAYERS]):
+        r = net[H_REC] + layer * RECORD
+        if net[r + R_KIND] != FREE:
+            _fill(_ws(net, grad + net[r + R_OUT]), np.float32(0.0), net[r + R_NOUT])
 
 
 @_jit(inline=True)

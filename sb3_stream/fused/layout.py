@@ -6,7 +6,8 @@ hyperparameter block and of the info array, the status codes and the limits of a
 A *program* is one ``int64`` array: a header (``H_*``), one record per layer (``R_*``) and one row per parameter
 tensor (``P_*``) holding the raw addresses of the tensor and of its optimizer state, and the description of its
 gradient (every gradient has the form ``d ⊗ x``). The header also holds the addresses of the program's float32
-workspace (activations, gradients, constants, scratch) and of its float64 hyperparameter block (``HP_*``).
+workspace (activations, gradients, constants, scratch), of its float64 hyperparameter block (``HP_*``) and of the
+BLAS matrix product the convolutions large enough for it use.
 
 The statistics sums follow the ``S_*`` layout of :mod:`sb3_stream.common.learner`. This module needs neither numba
 nor torch. The kernels freeze these values (and the ``S_*``) when they are compiled; numba's on-disk cache is keyed
@@ -60,6 +61,7 @@ H_PAR = 11  # index of the first parameter row in the program
 H_OPT = 12  # optimizer kind of the network's parameter group
 H_CONST = 13  # absolute workspace offset of the constants 0 and 1
 H_HP = 14  # address of the float64 hyperparameter block
+H_GEMM = 15  # address of a BLAS ``sgemm`` with the Fortran (LP64) interface; 0: none (the kernels' own loops)
 HEADER = 16
 
 #: layer record fields
@@ -85,6 +87,7 @@ R_HO = 18
 R_WO = 19
 R_SCR = 20  # absolute workspace offset of the Conv2d scratch: kernel gradient, bias gradient, patch gradient
 R_ROWS = 21  # Conv2d: 1 = patches stored as rows R[p, k] (im2row, for C·kh·kw ≥ H_out·W_out), 0 = columns P[k, p]
+R_GEMM = 22  # Conv2d: 1 = its matrix products are large enough for the BLAS sgemm (when the program has one)
 RECORD = 24
 
 #: parameter row fields: addresses of the tensor and of its state, then its gradient ``d ⊗ x`` (``d`` of

@@ -33,6 +33,7 @@ from torch import nn
 from sb3_stream.common.learner import ACLearner, ActionDraws, ACUpdateInfo, Learner, ValueLearner, ValueUpdateInfo
 from sb3_stream.common.optim import StreamOptimizer
 from sb3_stream.common.utils import DivergenceError
+from sb3_stream.fused.blas import sgemm
 from sb3_stream.fused.layout import (
     BAD_DELTA,
     BAD_WEIGHTS,
@@ -105,6 +106,17 @@ def load_kernels() -> ModuleType:
         raise UnsupportedNetwork(_KERNEL_ERROR) from None
     _COMPILE_SECONDS = time.perf_counter() - start
     return _KERNELS
+
+
+def gemm() -> tuple[int, str]:
+    """
+    The BLAS ``sgemm`` the kernels call for the large convolutions: ``(address, provider)`` (see
+    :mod:`sb3_stream.fused.blas`; ``(0, "none")``: their own loops).
+
+    :raises UnsupportedNetwork: when the kernels cannot be loaded
+    :raises GemmUnavailable: when ``SB3_STREAM_GEMM`` names a provider that is unavailable here
+    """
+    return sgemm(load_kernels().gemm_product)
 
 
 def fused_available() -> bool:
@@ -223,7 +235,9 @@ class _Network:
         ids = {id(p) for p in params}
         extra = [p for p in optimizer.param_groups[self.group]["params"] if id(p) not in ids]
         _check_params(extra, f"{what}'s optimizer group")
-        self.program = Program.build(trunk, heads, extra, in_size, optimizer_kind(optimizer))
+        address, self.gemm = gemm()
+        #: the BLAS provider of the large convolutions' products (:mod:`sb3_stream.fused.blas`)
+        self.program = Program.build(trunk, heads, extra, in_size, optimizer_kind(optimizer), address)
         #: every parameter of the group: the network's, then the extra ones
         self.params = params + extra
         self.info, self.at = info, at

@@ -168,6 +168,13 @@ def _pair(value: int | tuple[int, ...] | str) -> tuple[int, int]:
     return int(value[0]), int(value[1])
 
 
+#: the convolutions with at least this many multiply-adds per forward pass run their matrix products through the
+#: BLAS sgemm (when there is one, see :mod:`sb3_stream.fused.blas`): Atari's first two layers (2.1M and 0.8M), where
+#: a BLAS call is 2–4× faster than the kernels' loops; below it (MinAtar's 37k, Atari's third layer's 147k) the
+#: call's fixed cost outweighs that
+GEMM_MIN_MACS = 262_144
+
+
 @dataclass
 class Conv2dLayer(Layer):
     """
@@ -215,6 +222,11 @@ class Conv2dLayer(Layer):
         # kernel gradient, bias gradient, gradient of the im2col columns
         return self.n_weight + self.out_shape[0] + (self.n_columns if grad_in else 0)
 
+    @property
+    def macs(self) -> int:
+        """Multiply-adds of the forward pass."""
+        return self.n_weight * self.out_shape[1] * self.out_shape[2]
+
     def fields(self) -> dict[int, int]:
         (c, h, w), (o, ho, wo) = self.in_shape, self.out_shape
         # patches as rows when they are longer than the number of output positions (long inner loops)
@@ -223,6 +235,7 @@ class Conv2dLayer(Layer):
         return {
             layout.R_C: c, layout.R_H: h, layout.R_WI: w, layout.R_O: o, layout.R_HO: ho, layout.R_WO: wo,
             layout.R_KH: kh, layout.R_KW: kw, layout.R_SH: sh, layout.R_SW: sw, layout.R_ROWS: rows,
+            layout.R_GEMM: int(self.macs >= GEMM_MIN_MACS),
         }  # fmt: skip
 
     def gradients(self, src: int, dst: int) -> list[Gradient]:
@@ -478,7 +491,13 @@ class Program:
 
     @classmethod
     def build(
-        cls, trunk: list[Layer], heads: list[Layer], extra_params: list[torch.Tensor], in_size: int, optimizer: int
+        cls,
+        trunk: list[Layer],
+        heads: list[Layer],
+        extra_params: list[torch.Tensor],
+        in_size: int,
+        optimizer: int,
+        gemm: int = 0,
     ) -> Program:
         """
         :param trunk: layers applied one after the other to the input
@@ -486,6 +505,7 @@ class Program:
         :param extra_params: parameters updated with the network but without gradient (trace decay only)
         :param in_size: number of input features
         :param optimizer: optimizer kind of the network's parameter group
+        :param gemm: address of the BLAS sgemm for the large convolutions (0: the kernels' own loops)
         """
         builder = _Builder(in_size)
         src = 0
@@ -501,7 +521,7 @@ class Program:
         for t in extra_params:
             builder.add_free(t)
         net, workspace = builder.finish()
-        net[[layout.H_OUT, layout.H_NOUT, layout.H_OPT]] = out_offset, out_size, optimizer
+        net[[layout.H_OUT, layout.H_NOUT, layout.H_OPT, layout.H_GEMM]] = out_offset, out_size, optimizer, gemm
         program = cls(net, workspace, builder.params, in_size, out_size, out_offset, int(net[layout.H_SLOT]), optimizer)
         net[layout.H_WS] = workspace.ctypes.data
         net[layout.H_WSSIZE] = workspace.size
