@@ -7,6 +7,7 @@ import pickle
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize, sync_envs_normalization
 
 from sb3_stream.common.normalize import NonFiniteInputError, StreamNormalize, WelfordMeanVar
@@ -165,3 +166,143 @@ def test_stream_vec_env_matches_dummy_vec_env() -> None:
             n_done += 1
             np.testing.assert_array_equal(i1[0]["terminal_observation"], i2[0]["terminal_observation"])
     assert n_done >= 3
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Per-frame statistics: each frame normalized once as it arrives, before stacking (the official code's order)
+# ---------------------------------------------------------------------------------------------------------------
+class FrameEnv(gym.Env):
+    """Random ``(6, 5)`` uint8 frames, episodes of 3–9 steps; some episodes end by truncation."""
+
+    def __init__(self, seed: int = 0) -> None:
+        self.observation_space = gym.spaces.Box(0, 255, (6, 5), np.uint8)
+        self.action_space = gym.spaces.Discrete(2)
+        self.rng = np.random.default_rng(seed)
+        self.t, self.length = 0, 0
+
+    def _frame(self) -> np.ndarray:
+        return self.rng.integers(0, 256, (6, 5), dtype=np.uint8)
+
+    def reset(self, *, seed=None, options=None):
+        self.t, self.length = 0, int(self.rng.integers(3, 10))
+        return self._frame(), {}
+
+    def step(self, action):
+        self.t += 1
+        end = self.t >= self.length
+        truncated = end and self.length % 2 == 0
+        return self._frame(), float(action), end and not truncated, truncated, {}
+
+
+def _frame_stack_env(seed: int = 0) -> gym.Env:
+    return gym.wrappers.FrameStackObservation(FrameEnv(seed), 3)
+
+
+class _Transcription:
+    """The official order: per-pixel Welford statistics (Alg. 4, 6) below a stack repeating the first frame."""
+
+    def __init__(self, frame_shape: tuple[int, ...], k: int, eps: float = 1e-8) -> None:
+        self.mean, self.p, self.n, self.k, self.eps = np.zeros(frame_shape), np.zeros(frame_shape), 0, k, eps
+        self.stack: list[np.ndarray] = []
+
+    def arrive(self, frame: np.ndarray, start: bool) -> np.ndarray:
+        x = frame.astype(np.float64)
+        self.n += 1
+        mean = self.mean + (x - self.mean) / self.n
+        self.p = self.p + (x - self.mean) * (x - mean)
+        self.mean = mean
+        var = self.p / (self.n - 1) if self.n >= 2 else np.ones_like(self.p)
+        normalized = (x - self.mean) / np.sqrt(var + self.eps)
+        self.stack = [normalized] * self.k if start else [*self.stack[1:], normalized]
+        return np.stack(self.stack)
+
+
+def test_per_frame_statistics_follow_the_official_order() -> None:
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from sb3_stream import StreamQ
+
+    model = StreamQ("MlpPolicy", _frame_stack_env(), seed=0, learning_rate=0.1, backend="autograd")
+    assert model.obs_statistics == "per_frame"
+    normalizer = model.policy.obs_normalizer
+    assert normalizer.mean.shape == (6, 5) and normalizer.per_frame
+    reference = _Transcription((6, 5), 3)
+    checked = {"steps": 0, "ends": 0}
+
+    class Check(BaseCallback):
+        def _on_training_start(self) -> None:
+            first = np.asarray(self.model._last_obs)[0]
+            np.testing.assert_allclose(self.model._last_input[0], reference.arrive(first[-1], True), rtol=1e-6)
+
+        def _on_step(self) -> bool:
+            loc = self.locals
+            if loc["done"]:
+                terminal = loc["infos"][0]["terminal_observation"]
+                np.testing.assert_allclose(loc["next_obs"][0], reference.arrive(terminal[-1], False), rtol=1e-6)
+                reset = reference.arrive(loc["new_obs"][0][-1], True)
+                np.testing.assert_allclose(loc["new_input"][0], reset, rtol=1e-6)
+                checked["ends"] += 1
+            else:
+                np.testing.assert_allclose(
+                    loc["new_input"][0], reference.arrive(loc["new_obs"][0][-1], False), rtol=1e-6
+                )
+            checked["steps"] += 1
+            return True
+
+    model.learn(300, callback=Check())
+    assert checked["steps"] == 300 and checked["ends"] > 30
+    assert int(normalizer.count) == reference.n == 1 + 300 + checked["ends"]  # every arriving frame once
+    np.testing.assert_allclose(normalizer.mean.numpy(), reference.mean, rtol=1e-12)
+    # acting outside the loop: every frame of the stack normalized with the current statistics
+    obs = np.stack([FrameEnv(5)._frame() for _ in range(3)])[None]
+    var = reference.p / (reference.n - 1)
+    expected = (obs.astype(np.float64) - reference.mean) / np.sqrt(var + 1e-8)
+    actual = normalizer(torch.as_tensor(obs)).numpy()
+    np.testing.assert_allclose(actual, expected.astype(np.float32), rtol=1e-6)
+
+
+def test_per_frame_choice_and_checks(tmp_path) -> None:
+    from sb3_stream import StreamQ
+    from sb3_stream.common.normalize import ObservationNormalizer
+
+    assert StreamQ("MlpPolicy", _frame_stack_env()).obs_statistics == "per_frame"
+    slots = StreamQ("MlpPolicy", _frame_stack_env(), normalize_observations="per_entry")
+    assert slots.obs_statistics == "per_entry" and slots.policy.obs_normalizer.mean.shape == (3, 6, 5)
+    flat = gym.wrappers.FlattenObservation(_frame_stack_env())  # no longer a frame stack along the first axis
+    assert StreamQ("MlpPolicy", flat).obs_statistics == "per_entry"
+    with pytest.raises(ValueError, match="normalize_observations='per_slot': expected True, False, 'per_entry' or"):
+        StreamQ("MlpPolicy", _frame_stack_env(), normalize_observations="per_slot")
+    with pytest.raises(ValueError, match="normalize_observations='per_frame'"):
+        StreamQ("MlpPolicy", _frame_stack_env(), policy_kwargs={"obs_statistics": "per_frame"})
+    with pytest.raises(ValueError, match="Per-frame statistics need observations that stack frames"):
+        StreamQ("MlpPolicy", gym.make("CartPole-v1"), normalize_observations="per_frame")
+    # a stack that is not the previous one shifted by one frame (say, frames stacked along another axis)
+    normalizer = ObservationNormalizer(gym.spaces.Box(0, 255, (3, 6, 5), np.uint8), statistics="per_frame")
+    rng = np.random.default_rng(0)
+    stack = rng.integers(0, 256, (1, 3, 6, 5), dtype=np.uint8)
+    normalizer.update_normalize(stack, episode_start=True)
+    shifted = np.concatenate([stack[:, 1:], rng.integers(0, 256, (1, 1, 6, 5), dtype=np.uint8)], axis=1)
+    normalizer.update_normalize(shifted)
+    count = int(normalizer.count)
+    with pytest.raises(ValueError, match=r"not the previous one shifted by one frame.*'per_entry'"):
+        normalizer.update_normalize(rng.integers(0, 256, (1, 3, 6, 5), dtype=np.uint8))
+    assert int(normalizer.count) == count  # nothing was added
+    bad = np.full((1, 3, 6, 5), np.nan, dtype=np.float32)
+    floats = ObservationNormalizer(gym.spaces.Box(-1, 1, (3, 6, 5), np.float32), statistics="per_frame")
+    with pytest.raises(NonFiniteInputError):
+        floats.update_normalize(bad, episode_start=True)
+    assert int(floats.count) == 0
+
+    # save / load keep the kind; a file with the other kind's statistics says how to load it
+    model = StreamQ("MlpPolicy", _frame_stack_env(), seed=1)
+    model.learn(50)
+    model.save(tmp_path / "frames.zip")
+    loaded = StreamQ.load(tmp_path / "frames.zip", env=_frame_stack_env())
+    assert loaded.obs_statistics == "per_frame"
+    obs = np.asarray(loaded.get_env().reset())
+    np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
+    torch.testing.assert_close(loaded.policy.obs_normalizer.p, model.policy.obs_normalizer.p, rtol=0, atol=0)
+    slots.save(tmp_path / "slots.zip")
+    with pytest.raises(ValueError, match=r"loads with <Algorithm>.load\(path, obs_statistics='per_entry'\)"):
+        StreamQ.load(tmp_path / "slots.zip", env=_frame_stack_env(), obs_statistics="per_frame")
+    assert StreamQ.load(tmp_path / "slots.zip", env=_frame_stack_env()).obs_statistics == "per_entry"

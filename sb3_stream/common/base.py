@@ -40,12 +40,14 @@ from stable_baselines3.common.vec_env.patch_gym import _patch_env
 from sb3_stream.common.checks import check_keywords, check_policy_kwargs
 from sb3_stream.common.learner import BACKENDS, Learner
 from sb3_stream.common.normalize import (
+    OBS_STATISTICS,
     ObservationNormalizer,
     RewardScaler,
     VecScaleReward,
     VecTimeFeature,
     check_finite,
     find_time_feature,
+    stacks_frames,
     time_limit_of,
 )
 from sb3_stream.common.optim import StreamOptimizer, get_stream_optimizer_class
@@ -79,7 +81,12 @@ class StreamAlgorithm(BaseAlgorithm):
         dense LeCun-uniform initialization
     :param normalize_observations: Welford observation normalization, the first stage of the policy
         (:class:`~sb3_stream.common.normalize.ObservationNormalizer`: its statistics are saved with the
-        model and used by every way of acting, so ``predict`` takes the environment's own observations)
+        model and used by every way of acting, so ``predict`` takes the environment's own observations).
+        ``True``: per-frame statistics (one per pixel, each frame normalized once as it arrives, before it is
+        stacked: the official code's order) when the env stacks frames with ``FrameStackObservation`` (as
+        :func:`~sb3_stream.envs.make_atari_env` does), else one statistic per observation entry; ``"per_frame"`` /
+        ``"per_entry"`` choose (``"per_entry"`` on a frame stack: separate statistics per stack slot, every slot
+        normalized at every step); ``False``: none (the ablation)
     :param scale_rewards: scale rewards by the running std of the discounted return trace (a
         :class:`~sb3_stream.common.normalize.VecScaleReward` on the training env; the
         :class:`~sb3_stream.common.normalize.RewardScaler` is saved with the model)
@@ -123,7 +130,7 @@ class StreamAlgorithm(BaseAlgorithm):
         optimizer_kwargs: dict[str, Any] | None = None,
         layer_norm: bool = True,
         sparse_init: bool = True,
-        normalize_observations: bool = True,
+        normalize_observations: bool | str = True,
         scale_rewards: bool = True,
         time_feature: bool | str = "auto",
         timeout: str = "bootstrap",
@@ -151,6 +158,11 @@ class StreamAlgorithm(BaseAlgorithm):
             raise ValueError(f"Invalid backend={backend!r}: expected one of {BACKENDS}")
         if time_feature not in (True, False, "auto"):
             raise ValueError(f"Invalid time_feature={time_feature!r}: expected True, False or 'auto'")
+        if not (isinstance(normalize_observations, bool) or normalize_observations in OBS_STATISTICS):
+            raise ValueError(
+                f"Invalid normalize_observations={normalize_observations!r}: expected True, False, "
+                + " or ".join(repr(kind) for kind in OBS_STATISTICS)
+            )
         if timeout not in ("bootstrap", "terminal"):
             raise ValueError(f"Invalid timeout={timeout!r}: expected 'bootstrap' or 'terminal'")
         if env is not None:
@@ -179,6 +191,8 @@ class StreamAlgorithm(BaseAlgorithm):
         self.layer_norm = layer_norm
         self.sparse_init = sparse_init
         self.normalize_observations = normalize_observations
+        #: the observation statistics, ``"per_entry"`` or ``"per_frame"`` (resolved with the first policy)
+        self.obs_statistics: str | None = normalize_observations if isinstance(normalize_observations, str) else None
         self.scale_rewards = scale_rewards
         self.time_feature = time_feature
         self.timeout = timeout
@@ -359,10 +373,13 @@ class StreamAlgorithm(BaseAlgorithm):
         The policy's keyword arguments: the ablation switches, the observation normalization, the time
         feature, the κ values, the user's ``policy_kwargs`` and the stream optimizer.
         """
+        if self.obs_statistics is None:
+            self.obs_statistics = "per_frame" if self.env is not None and stacks_frames(self.env) else "per_entry"
         return {
             "layer_norm": self.layer_norm,
             "sparse_init": self.sparse_init,
-            "normalize_observations": self.normalize_observations,
+            "normalize_observations": bool(self.normalize_observations),
+            "obs_statistics": self.obs_statistics,
             "time_feature": bool(self.uses_time_feature),
             **kappas,
             **self.policy_kwargs,
@@ -489,7 +506,9 @@ class StreamAlgorithm(BaseAlgorithm):
         self.learner.external_writes = user_callback
         self.logger.record("config/backend", self.learner_backend, exclude="stdout")
         if new_episode or self._last_input is None:
-            self._last_input = self.obs_normalizer.update_normalize(cast(np.ndarray, self._last_obs))
+            self._last_input = self.obs_normalizer.update_normalize(
+                cast(np.ndarray, self._last_obs), episode_start=True
+            )
         callback.on_training_start(locals(), globals())
         callback.on_rollout_start()
         undo = _StatisticsUndo(self.obs_normalizer.statistics, self.reward_scaler)
@@ -720,7 +739,7 @@ def _arriving_inputs(
         return new_input, False, new_input
     next_obs = normalize(info["terminal_observation"][None], "environment (terminal observation)")
     terminated = timeout == "terminal" or not info.get("TimeLimit.truncated", False)
-    return next_obs, terminated, normalize(new_obs)
+    return next_obs, terminated, normalize(new_obs, "environment", True)
 
 
 @torch.no_grad()

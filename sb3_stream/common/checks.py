@@ -30,6 +30,7 @@ _ALGORITHM_ARGS = (
     "critic_kappa",
     "kappa",
     "normalize_observations",
+    "obs_statistics",
     "time_feature",
 )
 _GAUSSIAN_ONLY = ("log_std_init", "use_sde", "full_std", "use_expln", "squash_output")
@@ -174,6 +175,8 @@ def _rejection(algo: str, key: str, value: Any) -> str | None:
             switch = "`actor_kappa=` / `critic_kappa=`"
         elif not is_ac and key in ("actor_kappa", "critic_kappa"):
             switch = "`kappa=`"
+        elif key == "obs_statistics":
+            switch = "`normalize_observations='per_frame'` or `'per_entry'`"
         else:
             switch = f"`{key}=`"
         why = "it is an algorithm argument (here it would be overridden or ambiguous)"

@@ -227,6 +227,11 @@ class WelfordMeanVar:
         return f"WelfordMeanVar(count={self.count}, mean={self.mean!r}, var={self.var!r})"
 
 
+#: the two ways of keeping observation statistics: one per observation entry, or one per pixel of a frame of a
+#: stack of frames (each frame normalized once, as it arrives, before it is stacked)
+OBS_STATISTICS = ("per_entry", "per_frame")
+
+
 class ObservationNormalizer(nn.Module):
     """
     Welford observation normalization (Alg. 6) as the first, non-trainable stage of a stream policy:
@@ -238,14 +243,29 @@ class ObservationNormalizer(nn.Module):
 
     :meth:`forward` normalizes with the current statistics (no update, float64 arithmetic, float32
     result). The learn loop calls :meth:`update_normalize` once per observation as it arrives: the
-    statistics are updated first, then the observation is normalized with them (the paper's order);
-    both use the same numbers, so the training path and :meth:`forward` agree exactly.
+    statistics are updated first, then the observation is normalized with them (the paper's order).
+
+    Two kinds of statistics (``statistics``):
+
+    - ``"per_entry"``: one mean and variance per observation entry (for a stack of frames, per pixel *and* stack
+      slot), every entry updated with every observation. The training path and :meth:`forward` use the same numbers
+      and agree exactly.
+    - ``"per_frame"``, for observations that stack the last ``k`` frames along their first axis, newest last (as
+      ``FrameStackObservation`` and :func:`~sb3_stream.envs.make_atari_env` build them): one mean and variance per
+      pixel of a frame. In training each frame is added to the statistics and normalized *once*, when it arrives,
+      and the network sees the stack of the normalized frames: the order of the official code, whose
+      ``NormalizeObservation`` wrapper sits below ``FrameStack`` (a quarter of the work of normalizing the stack).
+      An older frame in the stack therefore keeps the normalization of its arrival, while :meth:`forward`
+      (``predict``, export) normalizes every frame of the stack with the current statistics; at evaluation, where
+      the statistics no longer change, the two agree. :meth:`update_normalize` checks that each observation is the
+      previous one shifted by one frame (else it raises: use ``"per_entry"``).
 
     :param observation_space: the policy's observation space (including the time feature, if any)
     :param enabled: normalize (``False``: the identity, cast to float32; the ablation)
     :param time_feature: the last entry of a 1-D observation is the time feature ``t/T − ½``: it is
         passed through unnormalized and has no statistics
     :param epsilon: ε added to the variance
+    :param statistics: ``"per_entry"`` or ``"per_frame"`` (see above)
     """
 
     mean: torch.Tensor
@@ -253,7 +273,12 @@ class ObservationNormalizer(nn.Module):
     count: torch.Tensor
 
     def __init__(
-        self, observation_space: spaces.Space, enabled: bool = True, time_feature: bool = False, epsilon: float = 1e-8
+        self,
+        observation_space: spaces.Space,
+        enabled: bool = True,
+        time_feature: bool = False,
+        epsilon: float = 1e-8,
+        statistics: str = "per_entry",
     ) -> None:
         super().__init__()
         if not isinstance(observation_space, spaces.Box):
@@ -263,19 +288,51 @@ class ObservationNormalizer(nn.Module):
             raise ValueError(
                 f"A time feature is the last entry of a 1-D observation; the observation space has shape {shape}"
             )
+        if statistics not in OBS_STATISTICS:
+            raise ValueError(f"Invalid observation statistics {statistics!r}: expected one of {OBS_STATISTICS}")
+        self.per_frame = statistics == "per_frame"
+        if self.per_frame and (time_feature or len(shape) < 2 or shape[0] < 1):
+            raise ValueError(
+                "Per-frame statistics need observations that stack frames along their first axis (shape (k, ...) "
+                f"with at least 2 dims, no time feature); the observation space has shape {shape}"
+                + (" and a time feature" if time_feature else "")
+                + ": use 'per_entry'"
+            )
         self.shape = shape
-        self.stats_shape = (shape[0] - 1,) if time_feature else shape
+        if self.per_frame:
+            self.stats_shape: tuple[int, ...] = shape[1:]
+        else:
+            self.stats_shape = (shape[0] - 1,) if time_feature else shape
         self.n_stats = int(np.prod(self.stats_shape))
         self.enabled = bool(enabled)
         self.time_feature = bool(time_feature)
         self.epsilon = float(epsilon)
+        self.statistics_kind = statistics
         self.register_buffer("mean", torch.zeros(self.stats_shape, dtype=torch.float64))
         self.register_buffer("p", torch.zeros(self.stats_shape, dtype=torch.float64))
         self.register_buffer("count", torch.zeros(1, dtype=torch.int64))
         self._views: tuple[Any, ...] | None = None
+        #: per-frame statistics: the last stack's frames 1..k−1 as they came (to check the next stack against) and
+        #: the last normalized stack (``None``: the next observation starts a stack)
+        self._stack: tuple[np.ndarray, np.ndarray] | None = None
 
     def extra_repr(self) -> str:
-        return f"shape={self.shape}, enabled={self.enabled}, time_feature={self.time_feature}, epsilon={self.epsilon}"
+        return (
+            f"shape={self.shape}, enabled={self.enabled}, time_feature={self.time_feature}, epsilon={self.epsilon}, "
+            f"statistics={self.statistics_kind!r}"
+        )
+
+    def _load_from_state_dict(self, state_dict: Any, prefix: str, *args: Any, **kwargs: Any) -> None:
+        mean = state_dict.get(prefix + "mean")
+        if mean is not None and tuple(mean.shape) != self.stats_shape:
+            other = "per_entry" if self.per_frame else "per_frame"
+            raise ValueError(
+                f"The saved observation statistics have shape {tuple(mean.shape)}, this policy's "
+                f"({self.statistics_kind!r}) {self.stats_shape}. A model saved with {other!r} statistics (models "
+                f"saved before per-frame statistics existed have 'per_entry' ones) loads with "
+                f"<Algorithm>.load(path, obs_statistics={other!r})"
+            )
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def _storage(self) -> tuple[WelfordMeanVar, np.ndarray, np.ndarray, np.ndarray]:
         """The statistics over the buffers' memory and their flat views (rebuilt if a buffer was replaced)."""
@@ -317,15 +374,21 @@ class ObservationNormalizer(nn.Module):
             return torch.cat([normalized, obs[:, self.n_stats :].float()], dim=1)
         return normalized
 
-    def update_normalize(self, obs: np.ndarray, where: str = "environment") -> np.ndarray:
+    def update_normalize(self, obs: np.ndarray, where: str = "environment", episode_start: bool = False) -> np.ndarray:
         """
-        The training path: add one observation to the statistics (when enabled), then normalize it.
+        The training path: add one observation to the statistics (when enabled), then normalize it. With per-frame
+        statistics only its newest frame is added and normalized; the others are the previous stack's (at an
+        episode start, the frames of the new stack normalized with the statistics after the newest was added).
 
         :param obs: one observation as a batch of one, shape ``(1, *shape)``
         :param where: what produced it (for the error message)
+        :param episode_start: ``obs`` is the first observation of an episode (per-frame statistics: a new stack)
         :return: a new float32 array of shape ``(1, *shape)``
         :raises NonFiniteInputError: ``obs`` holds NaN / Inf (the statistics are untouched)
+        :raises ValueError: per-frame statistics and ``obs`` is not the previous observation shifted by one frame
         """
+        if self.per_frame:
+            return self._update_normalize_frame(obs, where, episode_start)
         out = np.empty(obs.shape, dtype=np.float32)
         x = obs[0]
         if x.ndim != 1:
@@ -345,6 +408,62 @@ class ObservationNormalizer(nn.Module):
             raise NonFiniteInputError(f"The {where} returned a non-finite observation: {obs!r}")
         count[0] = new_count
         return out
+
+    def _update_normalize_frame(self, obs: np.ndarray, where: str, episode_start: bool) -> np.ndarray:
+        """:meth:`update_normalize` with per-frame statistics."""
+        frames = obs[0].reshape(obs.shape[1], -1)
+        out = np.empty(obs.shape, dtype=np.float32)
+        stacked = out.reshape(frames.shape)
+        previous = self._stack
+        start = episode_start or previous is None
+        if not start:
+            assert previous is not None
+            if not np.array_equal(frames[:-1], previous[0]):
+                raise ValueError(
+                    f"Per-frame observation statistics: the {where}'s observation is not the previous one shifted "
+                    f"by one frame (frames stacked along the first axis of shape {self.shape}, newest last, as "
+                    "FrameStackObservation stacks them). Use normalize_observations='per_entry' for other "
+                    "observations."
+                )
+        views = self._views
+        if views is None or views[0] is not self._buffers["mean"]:
+            self._storage()
+            views = self._views
+            assert views is not None
+        mean, p, count = views[4], views[5], views[6]
+        enabled, eps, kernel = self.enabled, self.epsilon, welford_kernel()
+        finite = not (start and frames.dtype.kind == "f" and not np.isfinite(frames).all())
+        new_count = kernel(frames[-1], mean, p, int(count[0]), enabled, enabled, eps, stacked[-1]) if finite else -1
+        if new_count < 0:
+            check_finite(np.asarray(obs), where=where)
+            raise NonFiniteInputError(f"The {where} returned a non-finite observation: {obs!r}")
+        count[0] = new_count
+        if start:  # the older frames of a new stack, with the statistics the newest was normalized with
+            for j in range(len(frames) - 1):
+                kernel(frames[j], mean, p, new_count, False, enabled, eps, stacked[j])
+        else:
+            assert previous is not None
+            stacked[:-1] = previous[1][1:]
+        self._stack = (frames[1:].copy(), stacked)
+        return out
+
+
+def stacks_frames(venv: VecEnv) -> bool:
+    """
+    Whether the observations of ``venv`` stack frames along their first axis, newest last: its envs are wrapped by
+    Gymnasium's ``FrameStackObservation`` and the observations have shape ``(stack_size, ...)`` with at least two
+    dims (what per-frame observation statistics need).
+    """
+    shape = getattr(venv.observation_space, "shape", None)
+    if not shape or len(shape) < 2:
+        return False
+    try:
+        if not venv.env_is_wrapped(gym.wrappers.FrameStackObservation)[0]:
+            return False
+        stack_size = venv.get_attr("stack_size")[0]
+    except (AttributeError, IndexError):
+        return False
+    return bool(stack_size == shape[0])
 
 
 def time_limit_of(venv: VecEnv) -> int | None:

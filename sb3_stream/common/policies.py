@@ -25,14 +25,21 @@ class NormalizedInputPolicy:
     observation_space: spaces.Space
     obs_normalizer: ObservationNormalizer
 
-    def _build_normalizer(self, normalize_observations: bool, time_feature: bool) -> None:
+    def _build_normalizer(self, normalize_observations: bool, time_feature: bool, obs_statistics: str) -> None:
         """Create ``obs_normalizer`` (call after ``nn.Module.__init__``)."""
         self.normalize_observations = normalize_observations
         self.time_feature = time_feature
-        self.obs_normalizer = ObservationNormalizer(self.observation_space, normalize_observations, time_feature)
+        self.obs_statistics = obs_statistics
+        self.obs_normalizer = ObservationNormalizer(
+            self.observation_space, normalize_observations, time_feature, statistics=obs_statistics
+        )
 
     def _normalizer_constructor_parameters(self) -> dict[str, Any]:
-        return {"normalize_observations": self.normalize_observations, "time_feature": self.time_feature}
+        return {
+            "normalize_observations": self.normalize_observations,
+            "time_feature": self.time_feature,
+            "obs_statistics": self.obs_statistics,
+        }
 
     def obs_to_tensor(self, observation: np.ndarray | dict[str, np.ndarray]) -> tuple[PyTorchObs, bool]:
         if isinstance(observation, np.ndarray) or np.isscalar(observation) or isinstance(observation, list):

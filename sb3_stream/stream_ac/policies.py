@@ -72,6 +72,9 @@ class StreamACPolicy(NormalizedInputPolicy, ActorCriticPolicy):
     :param ortho_init: must be False (SparseInit / LeCun initialization is used)
     :param normalize_observations: Welford observation normalization (else the inputs are used as they are)
     :param time_feature: the last observation entry is the time feature ``t/T − ½`` (never normalized)
+    :param obs_statistics: ``"per_entry"`` (one mean and variance per observation entry) or ``"per_frame"``
+        (observations stacking frames along their first axis: one per pixel, each frame normalized once as it
+        arrives; see :class:`~sb3_stream.common.normalize.ObservationNormalizer`)
     """
 
     def __init__(
@@ -95,6 +98,7 @@ class StreamACPolicy(NormalizedInputPolicy, ActorCriticPolicy):
         ortho_init: bool = False,
         normalize_observations: bool = True,
         time_feature: bool = False,
+        obs_statistics: str = "per_entry",
         **kwargs: Any,
     ) -> None:
         if share_features_extractor:
@@ -136,7 +140,7 @@ class StreamACPolicy(NormalizedInputPolicy, ActorCriticPolicy):
             optimizer_kwargs=optimizer_kwargs,
             **kwargs,
         )
-        self._build_normalizer(normalize_observations, time_feature)
+        self._build_normalizer(normalize_observations, time_feature, obs_statistics)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()

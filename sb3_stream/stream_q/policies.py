@@ -53,6 +53,9 @@ class StreamQPolicy(NormalizedInputPolicy, BasePolicy):
     :param n_outputs: number of network outputs (default: the number of discrete actions)
     :param normalize_observations: Welford observation normalization (else the inputs are used as they are)
     :param time_feature: the last observation entry is the time feature ``t/T − ½`` (never normalized)
+    :param obs_statistics: ``"per_entry"`` (one mean and variance per observation entry) or ``"per_frame"``
+        (observations stacking frames along their first axis: one per pixel, each frame normalized once as it
+        arrives; see :class:`~sb3_stream.common.normalize.ObservationNormalizer`)
     """
 
     def __init__(
@@ -74,6 +77,7 @@ class StreamQPolicy(NormalizedInputPolicy, BasePolicy):
         n_outputs: int | None = None,
         normalize_observations: bool = True,
         time_feature: bool = False,
+        obs_statistics: str = "per_entry",
     ) -> None:
         if n_outputs is None:
             if not isinstance(action_space, spaces.Discrete):
@@ -104,7 +108,7 @@ class StreamQPolicy(NormalizedInputPolicy, BasePolicy):
         self.sparsity = sparsity
         self.kappa = kappa
         self.n_outputs = n_outputs
-        self._build_normalizer(normalize_observations, time_feature)
+        self._build_normalizer(normalize_observations, time_feature, obs_statistics)
         self._build(lr_schedule)
 
     def _build(self, lr_schedule: Schedule) -> None:
