@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import cv2
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -23,6 +24,7 @@ from stable_baselines3.common.env_checker import check_env
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import VecTransposeImage
 
+from sb3_stream.common.normalize import stacks_frames
 from sb3_stream.envs import (
     MINATAR_GAMES,
     ETTStreamEnv,
@@ -34,6 +36,7 @@ from sb3_stream.envs import (
     make_minatar_env,
     minatar_env_id,
 )
+from sb3_stream.envs.atari import PREPROCESSING, AtariPreprocessing
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 ETTH2_PATH = REPO_ROOT.parent / "shared" / "data" / "ETTh2.csv"
@@ -102,7 +105,7 @@ def test_minatar_ids() -> None:
 
 
 def test_atari_observations_and_wrapper_chain() -> None:
-    env = make_atari_env("ALE/Breakout-v5")
+    env = make_atari_env("ALE/Breakout-v5", preprocessing="wrappers")
     assert env.observation_space == gym.spaces.Box(0, 255, (4, 84, 84), np.uint8)
     obs, _ = env.reset(seed=0)
     assert obs.shape == (4, 84, 84) and obs.dtype == np.uint8
@@ -117,8 +120,9 @@ def test_atari_observations_and_wrapper_chain() -> None:
     env.close()
 
 
-def test_atari_env_passes_through_sb3_wrapping_unchanged() -> None:
-    venv = BaseAlgorithm._wrap_env(make_atari_env("ALE/Pong-v5"), verbose=0)
+@pytest.mark.parametrize("preprocessing", PREPROCESSING)
+def test_atari_env_passes_through_sb3_wrapping_unchanged(preprocessing: str) -> None:
+    venv = BaseAlgorithm._wrap_env(make_atari_env("ALE/Pong-v5", preprocessing=preprocessing), verbose=0)
     assert not isinstance(venv, VecTransposeImage)  # already channels first
     assert venv.observation_space.shape == (4, 84, 84)
     inner = venv.envs[0]
@@ -126,8 +130,9 @@ def test_atari_env_passes_through_sb3_wrapping_unchanged() -> None:
     assert venv.reset().shape == (1, 4, 84, 84)
 
 
-def test_atari_life_loss_ends_the_agent_episode_but_not_the_game() -> None:
-    env = make_atari_env("ALE/Breakout-v5")
+@pytest.mark.parametrize("preprocessing", PREPROCESSING)
+def test_atari_life_loss_ends_the_agent_episode_but_not_the_game(preprocessing: str) -> None:
+    env = make_atari_env("ALE/Breakout-v5", preprocessing=preprocessing)
     env.reset(seed=0)
     env.action_space.seed(0)
     ale = env.unwrapped.ale
@@ -146,8 +151,9 @@ def test_atari_life_loss_ends_the_agent_episode_but_not_the_game() -> None:
     env.close()
 
 
-def test_atari_rewards_are_unclipped_and_monitor_sees_game_scores() -> None:
-    env = make_atari_env("ALE/SpaceInvaders-v5")  # invaders are worth 5 to 30 points
+@pytest.mark.parametrize("preprocessing", PREPROCESSING)
+def test_atari_rewards_are_unclipped_and_monitor_sees_game_scores(preprocessing: str) -> None:
+    env = make_atari_env("ALE/SpaceInvaders-v5", preprocessing=preprocessing)  # invaders: 5 to 30 points
     env.reset(seed=0)
     env.action_space.seed(0)
     rewards: list[float] = []
@@ -170,8 +176,9 @@ def test_atari_rewards_are_unclipped_and_monitor_sees_game_scores() -> None:
     env.close()
 
 
-def test_atari_noop_reset_count() -> None:
-    env = make_atari_env("ALE/MsPacman-v5")  # no FIRE action: the frames after a reset are the no-ops only
+@pytest.mark.parametrize("preprocessing", PREPROCESSING)
+def test_atari_noop_reset_count(preprocessing: str) -> None:
+    env = make_atari_env("ALE/MsPacman-v5", preprocessing=preprocessing)  # no FIRE: after a reset, the no-ops only
     assert FireResetEnv not in wrapper_chain(env)
     counts = set()
     for seed in range(8):
@@ -180,15 +187,22 @@ def test_atari_noop_reset_count() -> None:
     assert counts <= set(range(0, 31))
     assert len(counts) > 1  # random
     env.close()
-    no_noops = make_atari_env("ALE/MsPacman-v5", noop_max=0)
+    no_noops = make_atari_env("ALE/MsPacman-v5", noop_max=0, preprocessing=preprocessing)
     no_noops.reset(seed=0)
     assert no_noops.unwrapped.ale.getEpisodeFrameNumber() == 0
     assert NoopResetEnv not in wrapper_chain(no_noops)
 
 
-def test_atari_options_and_errors() -> None:
-    env = make_atari_env("BreakoutNoFrameskip-v4", frame_stack=2, screen_size=42, repeat_action_probability=0.25)
-    assert env.observation_space.shape == (2, 42, 42)
+@pytest.mark.parametrize("preprocessing", PREPROCESSING)
+def test_atari_options_and_errors(preprocessing: str) -> None:
+    env = make_atari_env(
+        "BreakoutNoFrameskip-v4",
+        frame_stack=2,
+        screen_size=42,
+        repeat_action_probability=0.25,
+        preprocessing=preprocessing,
+    )
+    assert env.observation_space.shape == (2, 42, 42) and env.reset(seed=0)[0].shape == (2, 42, 42)
     assert env.unwrapped.ale.getFloat("repeat_action_probability") == 0.25
     with pytest.raises(ValueError, match="frame_skip"):
         make_atari_env("ALE/Breakout-v5", frameskip=4)
@@ -196,6 +210,72 @@ def test_atari_options_and_errors() -> None:
         make_atari_env("CartPole-v1")
     with pytest.raises(ValueError, match="repeat_action_probability"):
         make_atari_env("ALE/Breakout-v5", repeat_action_probability=1.5)
+    with pytest.raises(ValueError, match="Invalid preprocessing='cv2': expected one of"):
+        make_atari_env("ALE/Breakout-v5", preprocessing="cv2")
+
+
+@pytest.mark.parametrize("game", ["ALE/Breakout-v5", "ALE/Pong-v5", "ALE/SpaceInvaders-v5"])
+def test_atari_preprocessing_has_the_semantics_of_the_wrappers(game: str, tmp_path: Path) -> None:
+    """
+    AtariPreprocessing against SB3's wrapper chain, the same random actions for 2,500 steps (dozens of lost lives,
+    game overs, no-op and FIRE resets): equal rewards, ends, lives, game episodes and Monitor files; the frames
+    differ only where ALE's grayscale of the max-pooled frames differs from OpenCV's.
+    """
+    fast = make_atari_env(game, monitor_kwargs={"filename": str(tmp_path / "fast")})
+    reference = make_atari_env(game, preprocessing="wrappers", monitor_kwargs={"filename": str(tmp_path / "ref")})
+    assert isinstance(fast, AtariPreprocessing) and isinstance(reference, gym.wrappers.FrameStackObservation)
+    assert fast.observation_space == reference.observation_space
+    (obs, _), (ref_obs, _) = fast.reset(seed=3), reference.reset(seed=3)
+    rng = np.random.default_rng(0)
+    differing, ends, games = [], 0, 0
+    for _ in range(2500):
+        action = int(rng.integers(fast.action_space.n))
+        obs, reward, terminated, truncated, info = fast.step(action)
+        ref_obs, ref_reward, ref_terminated, ref_truncated, ref_info = reference.step(action)
+        assert (reward, terminated, truncated) == (ref_reward, ref_terminated, ref_truncated)
+        assert info["lives"] == ref_info["lives"] and info["frame_number"] == ref_info["frame_number"]
+        assert info.get("episode", {}).get("r") == ref_info.get("episode", {}).get("r")
+        assert info.get("episode", {}).get("l") == ref_info.get("episode", {}).get("l")
+        games += "episode" in info
+        differing.append(np.mean(obs != ref_obs))
+        if terminated or truncated:
+            ends += 1
+            (obs, _), (ref_obs, _) = fast.reset(), reference.reset()
+            differing.append(np.mean(obs != ref_obs))
+    assert ends >= 2 and (game != "ALE/Breakout-v5" or games >= 10)
+    assert max(differing) < 0.002 and np.mean(differing) < 1e-4
+    if game == "ALE/Breakout-v5":  # (its palette: the two grayscale conversions agree everywhere)
+        assert max(differing) == 0.0
+    fast.close(), reference.close()
+    rows = [(tmp_path / f"{name}.monitor.csv").read_text().splitlines()[2:] for name in ("fast", "ref")]
+    assert [row.split(",")[:2] for row in rows[0]] == [row.split(",")[:2] for row in rows[1]]
+
+
+def test_area_resize_is_opencv_inter_area() -> None:
+    from sb3_stream.envs.atari import _area_resize_kernel, _area_resize_numpy, area_taps
+
+    rng = np.random.default_rng(0)
+    for height, width, size in [(210, 160, 84), (250, 160, 84), (210, 160, 42), (84, 84, 84)]:
+        taps = area_taps(height, size), area_taps(width, size)
+        for resize in (_area_resize_kernel(), _area_resize_numpy):
+            for _ in range(20):
+                src = rng.integers(0, 256, (height, width), dtype=np.uint8)
+                out = np.empty((size, size), dtype=np.uint8)
+                resize(src, out, *taps)
+                np.testing.assert_array_equal(out, cv2.resize(src, (size, size), interpolation=cv2.INTER_AREA))
+
+
+def test_atari_preprocessing_needs_the_raw_env() -> None:
+    from sb3_stream.envs.atari import wrap_atari
+
+    raw = gym.make("ALE/Breakout-v5", frameskip=1, repeat_action_probability=0.0)
+    limited = gym.wrappers.TimeLimit(raw, 100)  # a wrapper that changes steps: never bypassed
+    assert not isinstance(wrap_atari(limited), AtariPreprocessing)
+    with pytest.raises(ValueError, match="AtariPreprocessing drives ALE directly"):
+        AtariPreprocessing(limited)
+    assert isinstance(wrap_atari(gym.make("ALE/Breakout-v5", frameskip=1)), AtariPreprocessing)
+    venv = BaseAlgorithm._wrap_env(make_atari_env("ALE/Breakout-v5"), verbose=0)
+    assert stacks_frames(venv)  # per-frame observation statistics by default
 
 
 # ----------------------------------------------------------------------------------------------------------------------

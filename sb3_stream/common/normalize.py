@@ -451,14 +451,16 @@ class ObservationNormalizer(nn.Module):
 def stacks_frames(venv: VecEnv) -> bool:
     """
     Whether the observations of ``venv`` stack frames along their first axis, newest last: its envs are wrapped by
-    Gymnasium's ``FrameStackObservation`` and the observations have shape ``(stack_size, ...)`` with at least two
-    dims (what per-frame observation statistics need).
+    Gymnasium's ``FrameStackObservation`` (or by a wrapper declaring ``frames_stacked_first = True``, such as
+    :class:`~sb3_stream.envs.atari.AtariPreprocessing`) and the observations have shape ``(stack_size, ...)`` with
+    at least two dims (what per-frame observation statistics need).
     """
     shape = getattr(venv.observation_space, "shape", None)
     if not shape or len(shape) < 2:
         return False
     try:
-        if not venv.env_is_wrapped(gym.wrappers.FrameStackObservation)[0]:
+        stacked = venv.env_is_wrapped(gym.wrappers.FrameStackObservation)[0]
+        if not stacked and venv.get_attr("frames_stacked_first")[0] is not True:
             return False
         stack_size = venv.get_attr("stack_size")[0]
     except (AttributeError, IndexError):

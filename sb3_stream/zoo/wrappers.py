@@ -23,6 +23,7 @@ def stream_atari_wrapper(
     frame_stack: int = 4,
     terminal_on_life_loss: bool = True,
     fire_on_reset: bool = True,
+    preprocessing: str = "ale",
 ) -> gym.Env:
     """
     The stream-x paper's Atari preprocessing (App. F) applied to an (already ``Monitor``-ed) raw ALE env,
@@ -40,6 +41,7 @@ def stream_atari_wrapper(
     :param frame_stack: number of stacked frames
     :param terminal_on_life_loss: end the agent's episode on every lost life
     :param fire_on_reset: press FIRE on reset in games that need it to start
+    :param preprocessing: ``"ale"`` (one wrapper driving ALE, the default) or ``"wrappers"`` (SB3's wrappers)
     :return: the wrapped env
     """
     inner_skip = getattr(env.unwrapped, "_frameskip", 1)
@@ -48,4 +50,6 @@ def stream_atari_wrapper(
             f"stream_atari_wrapper repeats actions itself, but the ALE env already skips {inner_skip!r} frames: "
             "set env_kwargs: {frameskip: 1, repeat_action_probability: 0.0} for ALE/<Game>-v5 ids"
         )
-    return wrap_atari(env, noop_max, frame_skip, screen_size, frame_stack, terminal_on_life_loss, fire_on_reset)
+    return wrap_atari(
+        env, noop_max, frame_skip, screen_size, frame_stack, terminal_on_life_loss, fire_on_reset, preprocessing
+    )
