@@ -92,7 +92,9 @@ def network_floors(model: Any, rates: dict[str, float]) -> dict[str, float]:
     The compute and memory floors of one step of ``model`` (a stream-x algorithm), in µs.
 
     Forward passes per step: Stream AC, the critic's v̂(S) and v̂(S′) and the actor's π(·|S′) (π(·|S) was
-    computed by the previous update); the value algorithms, q̂(S′) (q̂(S) was computed to act).
+    computed by the previous update); the value algorithms, q̂(S) to act (with the weights of the last update; the
+    update reuses it) and q̂(S′) for the target (with the weights before this update). Both are counted: an update
+    changes every weight, so neither pass can stand in for the other.
     """
     policy = model.policy
     obs = torch.zeros((1, *model.observation_space.shape))
@@ -101,7 +103,7 @@ def network_floors(model: Any, rates: dict[str, float]) -> dict[str, float]:
     n_params = sum(p.numel() for p in params)
     adaptive = "beta2" in policy.optimizer.param_groups[0]
     if hasattr(policy, "q_net"):
-        macs = _update_macs(_layer_macs(policy.q_net, x), forward_passes=1)
+        macs = _update_macs(_layer_macs(policy.q_net, x), forward_passes=2)
     else:
         actor = nn.Sequential(policy.pi_features_extractor, policy.mlp_extractor.policy_net)
         critic = nn.Sequential(policy.vf_features_extractor, policy.mlp_extractor.value_net, policy.value_net)

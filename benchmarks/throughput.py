@@ -99,6 +99,36 @@ def env_floor(algo: str, env_id: str, policy: str, steps: int) -> dict[str, Any]
     return {"steps_per_second": steps / (time.perf_counter() - start)}
 
 
+def atari_chain(env_id: str, chain: str, steps: int) -> float:
+    """
+    µs per step of random actions (resets included) through ``chain``: ``"ale4"``, ALE's own frameskip-4 step
+    (``gymnasium.make(env_id, frameskip=4)``, RGB observations, no preprocessing); ``"ale"`` / ``"wrappers"``, the
+    package's Atari preprocessing (:func:`~sb3_stream.envs.make_atari_env`) in that implementation.
+    """
+    import gymnasium as gym
+
+    from sb3_stream.envs import make_atari_env
+    from sb3_stream.envs.atari import _register_ale
+
+    _register_ale()
+    if chain == "ale4":
+        env = gym.make(env_id, frameskip=4, repeat_action_probability=0.0)
+    else:
+        env = make_atari_env(env_id, preprocessing=chain)
+    rng = np.random.default_rng(0)
+    actions = rng.integers(env.action_space.n, size=1000)
+    env.reset(seed=0)
+    for i in range(200):  # warm-up
+        if any(env.step(int(actions[i]))[2:4]):
+            env.reset()
+    start = time.perf_counter()
+    for i in range(steps):
+        if any(env.step(int(actions[i % 1000]))[2:4]):
+            env.reset()
+    env.close()
+    return (time.perf_counter() - start) / steps * 1e6
+
+
 def _zoo_hyperparams(algo: str, env_id: str) -> dict[str, Any]:
     """rl-zoo3's defaults for ``env_id`` (or the closest entry: ``atari`` for MinAtar)."""
     import rl_zoo3
@@ -202,6 +232,17 @@ def main() -> None:
         row["agent_us"] = float(np.median(agent_us))
         row["agent_over_compute_floor"] = row["agent_us"] / row["network"]["compute_floor_us"]
         row["agent_over_memory_floor"] = row["agent_us"] / row["network"]["memory_floor_us"]
+        if env_id.startswith("ALE/"):
+            chains: dict[str, list[float]] = {"ale4": [], "ale": [], "wrappers": []}
+            for _ in range(args.repeats):
+                for chain, times in chains.items():
+                    times.append(atari_chain(env_id, chain, max(args.steps // 2, 1000)))
+            row["atari_chain_us"] = {chain: float(np.median(times)) for chain, times in chains.items()}
+            row["atari_chain_over_ale4"] = {
+                chain: float(np.median([t / a for t, a in zip(times, chains["ale4"], strict=True)]))
+                for chain, times in chains.items()
+                if chain != "ale4"
+            }
         if not args.skip_baselines:
             for name in baselines:
                 row[name] = sb3_baseline(name, env_id, args.baseline_steps)
@@ -251,6 +292,14 @@ def main() -> None:
             f"{r['env']:<22} "
             + " ".join(f"{parts[k]:>9.1f}" for k in ("env", "normalize", "act", "update", "loop", "step"))
         )
+    for r in rows:
+        if "atari_chain_us" in r:
+            us, ratio = r["atari_chain_us"], r["atari_chain_over_ale4"]
+            print(
+                f"\n{r['env']} env chain, random actions (µs per step, medians; ratios: medians per repetition): "
+                f"ALE's own frameskip-4 step {us['ale4']:.0f}; AtariPreprocessing {us['ale']:.0f} "
+                f"({ratio['ale']:.2f}x); SB3's wrappers {us['wrappers']:.0f} ({ratio['wrappers']:.2f}x)"
+            )
     print("\ncompile / warm-up seconds (fused):", {r["env"]: round(r["fused"]["warmup_seconds"], 2) for r in rows})
     meta = {"machine": platform.platform(), "processor": platform.processor(), "cpus": os.cpu_count(), **RATES}
     with open(args.json, "w") as f:
