@@ -207,3 +207,88 @@ def test_deepcopy_and_pickle_keep_a_working_optimizer(cls) -> None:
     for clone in (copy.deepcopy(opt), pickle.loads(pickle.dumps(opt))):
         assert len(clone.last_step_scale) == len(clone.param_groups)
         assert TRACE_KEY in next(iter(clone.state.values()))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Algorithm 2: bounding the effective step size with backtracking
+# ---------------------------------------------------------------------------------------------------------------
+def _backtracking_transcription(
+    w: np.ndarray, z: np.ndarray, delta: float, error, alpha: float, beta: float, xi_max: float
+) -> tuple[np.ndarray, float]:
+    """The paper's Algorithm 2, literally (float64): w′ ← w + αδz; while (δ − δ(w′))/δ > ξ_max: α ← βα; w′ ← …"""
+    w_new = w + alpha * delta * z
+    while (delta - error(w_new)) / delta > xi_max:
+        alpha = beta * alpha
+        w_new = w + alpha * delta * z
+    return w_new, alpha
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_backtracking_matches_algorithm_2(seed: int) -> None:
+    from sb3_stream.common.optim import BacktrackingGD
+
+    rng = np.random.default_rng(seed)
+    x, target = rng.normal(size=6) * 3, float(rng.normal() * 10)  # a linear prediction q(x) = w·x
+    w = torch.tensor(rng.normal(size=6), dtype=torch.float64, requires_grad=True)
+    optimizer = BacktrackingGD([w], lr=1.0, gamma=0.9, lamda=0.5, xi_max=0.05, beta=0.5)
+    z_ref = np.zeros(6)
+    for _ in range(5):
+        w0 = w.detach().numpy().copy()
+        q = (w * torch.as_tensor(x)).sum()
+        delta = target - float(q.detach())
+        optimizer.zero_grad()
+        q.backward()
+        z_ref = 0.9 * 0.5 * z_ref + x  # z ← γλz + ∇q
+
+        def error() -> float:
+            with torch.no_grad():
+                return target - float((w * torch.as_tensor(x)).sum())
+
+        optimizer.step(delta, error=error)
+        expected, alpha = _backtracking_transcription(w0, z_ref, delta, lambda v: target - float(v @ x), 1.0, 0.5, 0.05)
+        np.testing.assert_allclose(w.detach().numpy(), expected, rtol=1e-12)
+        assert optimizer.last_step_scale == [alpha]
+        assert 0 < optimizer.last_effective_step_size <= 0.05
+        assert optimizer.last_trace_norm[0] == pytest.approx(np.abs(z_ref).sum())
+        assert alpha < 1.0  # a full step on this sample would overshoot (ξ ≫ 1 with |x| ~ 3)
+
+
+def test_backtracking_checks_and_the_learn_loop() -> None:
+    import gymnasium as gym
+
+    from sb3_stream import StreamQ
+    from sb3_stream.common.optim import BacktrackingGD
+
+    w = torch.zeros(3, requires_grad=True)
+    with pytest.raises(ValueError, match="needs error="):
+        BacktrackingGD([w]).step(1.0)
+    for kwargs in ({"xi_max": 0.0}, {"beta": 1.0}, {"max_backtracks": -1}):
+        with pytest.raises(ValueError, match="Invalid"):
+            BacktrackingGD([w], **kwargs)
+    assert get_stream_optimizer_class("Backtracking") is BacktrackingGD
+    # the learn loop passes the full error (target recomputed); the fused backend does not run this optimizer
+    model = StreamQ("MlpPolicy", gym.make("CartPole-v1"), optimizer="Backtracking", seed=0)
+    ratios: list[float] = []
+    original = BacktrackingGD.step
+
+    def recording_step(self, delta, reset=False, error=None):
+        original(self, delta, reset=reset, error=error)
+        ratios.append(self.last_effective_step_size)
+
+    BacktrackingGD.step = recording_step  # type: ignore[method-assign]
+    try:
+        model.learn(600)
+    finally:
+        BacktrackingGD.step = original  # type: ignore[method-assign]
+    assert model.learner_backend == "autograd" and len(ratios) == 600
+    assert max(ratios) <= 0.05 + 1e-12  # (ξ < 0: the step moved the bootstrapped target more than the estimate)
+    assert sum(1 for r in ratios if r != 0) > 500
+    with pytest.raises(Exception, match="BacktrackingGD is not supported"):
+        StreamQ("MlpPolicy", gym.make("CartPole-v1"), optimizer="Backtracking", backend="fused").learn(10)
+
+
+def test_backtracking_is_refused_by_stream_ac() -> None:
+    from sb3_stream import StreamAC
+
+    with pytest.raises(ValueError, match="the critic has one, the actor does not"):
+        StreamAC("MlpPolicy", "Pendulum-v1", optimizer="Backtracking")

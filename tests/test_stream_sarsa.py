@@ -39,9 +39,11 @@ def instrument(model: StreamSARSA) -> tuple[list[tuple[Any, ...]], list[tuple[np
             calls.append(("values", obs.copy(), q.copy()))
             return q
 
-        def logged_update(obs: np.ndarray, index: int, target: float, cut_trace: bool, reset: bool) -> Any:
+        def logged_update(
+            obs: np.ndarray, index: int, target: float, cut_trace: bool, reset: bool, error: Any = None
+        ) -> Any:
             calls.append(("update", obs.copy(), index, target, cut_trace))
-            return update(obs, index, target, cut_trace, reset)
+            return update(obs, index, target, cut_trace, reset, error)
 
         learner.values, learner.update = logged_values, logged_update  # type: ignore[method-assign]
 

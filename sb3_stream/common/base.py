@@ -74,7 +74,8 @@ class StreamAlgorithm(BaseAlgorithm):
     :param gamma: discount factor γ
     :param lamda: eligibility-trace decay λ
     :param optimizer: ``"ObGD"`` (the paper's), ``"AdaptiveObGD"``, ``"Adam"`` or ``"SGD"`` (the
-        "classic" ablations with traces), or a stream optimizer class
+        "classic" ablations with traces), ``"Backtracking"`` (the paper's idealized Algorithm 2, value-based
+        algorithms only), or a stream optimizer class
     :param optimizer_kwargs: extra keyword arguments of the optimizer (e.g. ``betas`` for Adam)
     :param layer_norm: LayerNorm (no affine, per sample) before every hidden LeakyReLU
     :param sparse_init: SparseInit (sparsity ``policy_kwargs["sparsity"]``, 0.9 by default) instead of

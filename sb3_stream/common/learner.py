@@ -28,6 +28,7 @@ Contract shared by all learners:
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from typing import ClassVar, NamedTuple
 
 import numpy as np
@@ -215,8 +216,19 @@ class ValueLearner(Learner):
         """``q̂(S, ·)`` with the current weights, float array of shape ``(n,)``."""
 
     @abstractmethod
-    def update(self, obs: np.ndarray, index: int, target: float, cut_trace: bool, reset: bool) -> ValueUpdateInfo:
+    def update(
+        self,
+        obs: np.ndarray,
+        index: int,
+        target: float,
+        cut_trace: bool,
+        reset: bool,
+        error: Callable[[], float] | None = None,
+    ) -> ValueUpdateInfo:
         """
         ``δ = target − q̂(S, index)``; if ``cut_trace`` the trace is zeroed first (Watkins' cut after a
         non-greedy action); ``z ← γλ z + ∇q̂(S, index)``; ObGD step; trace zeroed afterwards if ``reset``.
+        ``error``: δ recomputed with the weights as they are when it is called, target included, for an optimizer
+        that tries counterfactual weights (the paper's Algorithm 2, ``BacktrackingGD``; without it, the target is
+        held fixed); the other optimizers ignore it.
         """

@@ -16,7 +16,7 @@ and ``lamda``. One optimizer may therefore hold the actor (κ = 3) and the criti
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from typing import Any, Protocol, runtime_checkable
 
 import torch
@@ -377,12 +377,129 @@ def _drop_key(params: Iterable[Tensor] | Iterable[dict[str, Any]], key: str) -> 
     return out
 
 
+class BacktrackingGD(_LastStepReport, Optimizer):
+    """
+    Bounding the effective step size with backtracking (Algorithm 2 of the stream-x paper, the "idealized
+    optimizer" that motivates ObGD), with accumulating eligibility traces.
+
+    Per step: ``z ← γλz + ∇f``; then, starting from ``α = lr``, the counterfactual weights
+    ``w′ = w + α δ z`` are tried and the error recomputed with them, ``δ₊ = δ(w′)``; while the effective step size
+    ``ξ = (δ − δ₊) / δ`` exceeds ``xi_max`` (or ``δ₊`` is not finite), ``α ← β α``. The last ``w′`` is kept.
+    Every parameter group takes the same factor ``α / lr`` (one error for all of them: Stream AC's critic δ
+    bounds the actor's step as well). Each try costs the forward passes of one error evaluation, the expense the
+    paper avoids with ObGD. The paper's loop has no bound; here at most ``max_backtracks`` reductions are tried,
+    then the last (smallest) step is kept.
+
+    Only the autograd learners run it: they pass ``error``, a function recomputing δ with the current weights
+    (the target included); the fused backend does not implement it (``backend="auto"`` falls back to autograd).
+
+    :param params: parameters or parameter groups (a ``kappa`` key is accepted and ignored)
+    :param lr: starting step size α (``α_Init`` ∈ (0, 1])
+    :param gamma: discount factor γ used in the trace decay
+    :param lamda: trace decay λ
+    :param xi_max: the largest effective step size accepted, ``ξ_max`` ∈ (0, 1] (paper's example: 0.05)
+    :param beta: the backtracking factor β ∈ (0, 1)
+    :param max_backtracks: the most reductions of α per step
+    :param kappa: ignored (ObGD's κ has no meaning here; accepted so that the stream policies can pass it)
+    """
+
+    #: ``step`` needs ``error``, δ recomputed with the current weights
+    needs_error = True
+
+    def __init__(
+        self,
+        params: Iterable[Tensor] | Iterable[dict[str, Any]],
+        lr: float = 1.0,
+        gamma: float = 0.99,
+        lamda: float = 0.8,
+        xi_max: float = 0.05,
+        beta: float = 0.5,
+        max_backtracks: int = 30,
+        kappa: float | None = None,
+    ) -> None:
+        _check_hyperparameters(lr, gamma, lamda, 1.0)
+        if not 0.0 < xi_max <= 1.0:
+            raise ValueError(f"Invalid xi_max={xi_max!r}: expected a number in (0, 1]")
+        if not 0.0 < beta < 1.0:
+            raise ValueError(f"Invalid beta={beta!r}: expected a number in (0, 1)")
+        if isinstance(max_backtracks, bool) or not isinstance(max_backtracks, int) or max_backtracks < 0:
+            raise ValueError(f"Invalid max_backtracks={max_backtracks!r}: expected an integer >= 0")
+        defaults = dict(lr=lr, gamma=gamma, lamda=lamda)
+        super().__init__(_drop_key(params, "kappa"), defaults)
+        self.xi_max, self.beta, self.max_backtracks = float(xi_max), float(beta), max_backtracks
+        self._init_last_step_report()
+
+    def _trace(self, p: Tensor) -> Tensor:
+        state = self.state[p]
+        if TRACE_KEY not in state:
+            state[TRACE_KEY] = torch.zeros_like(p, memory_format=torch.preserve_format)
+        return state[TRACE_KEY]
+
+    def _overshoots(self, delta: float, delta_after: float) -> bool:
+        """Whether the effective step size ``(δ − δ₊)/δ`` exceeds ``ξ_max`` (a non-finite ``δ₊`` counts)."""
+        return not math.isfinite(delta_after) or (delta - delta_after) / delta > self.xi_max
+
+    @torch.no_grad()
+    def step(  # type: ignore[override]
+        self, delta: float, reset: bool = False, error: Callable[[], float] | None = None
+    ) -> None:
+        """
+        Accumulate ``p.grad`` into the traces and take the backtracked step.
+
+        :param delta: the error δ with the current weights
+        :param reset: zero the traces after the update
+        :param error: δ recomputed with the weights as they are when it is called
+        :raises ValueError: without ``error``
+        """
+        if error is None:
+            raise ValueError("BacktrackingGD.step needs error=, a function recomputing δ with the current weights")
+        delta = float(delta)
+        params, traces, starts, rates = [], [], [], []
+        for i, group in enumerate(self.param_groups):
+            decay = group["gamma"] * group["lamda"]
+            group_traces = []
+            for p in group["params"]:
+                z = self._trace(p)
+                z.mul_(decay)
+                if p.grad is not None:
+                    z.add_(p.grad)
+                params.append(p)
+                traces.append(z)
+                group_traces.append(z)
+                starts.append(p.detach().clone())
+                rates.append(group["lr"])
+            self.last_trace_norm[i] = float(sum(float(z.abs().sum()) for z in group_traces))
+        factor, xi = 1.0, 0.0
+        if delta != 0.0 and math.isfinite(delta):
+            for tries in range(self.max_backtracks + 1):
+                for p, w, z, lr in zip(params, starts, traces, rates, strict=True):
+                    torch.add(w, z, alpha=lr * factor * delta, out=p)
+                delta_after = float(error())
+                xi = (delta - delta_after) / delta if math.isfinite(delta_after) else math.inf
+                if tries == self.max_backtracks or not self._overshoots(delta, delta_after):
+                    break
+                factor *= self.beta
+        self.last_step_scale = [factor] * len(self.param_groups)
+        #: the effective step size ξ of the step taken (0 when δ = 0)
+        self.last_effective_step_size = xi
+        if reset:
+            torch._foreach_zero_(traces)
+
+    @torch.no_grad()
+    def reset_traces(self) -> None:
+        """Set every eligibility trace to zero."""
+        for group in self.param_groups:
+            for p in group["params"]:
+                self._trace(p).zero_()
+
+
 #: Names accepted by the ``optimizer`` argument of the stream algorithms.
 STREAM_OPTIMIZERS: dict[str, type[Optimizer]] = {
     "ObGD": ObGD,
     "AdaptiveObGD": AdaptiveObGD,
     "Adam": TraceAdam,
     "SGD": TraceSGD,
+    "Backtracking": BacktrackingGD,
 }
 
 

@@ -21,6 +21,7 @@ import importlib
 import math
 import operator
 import time
+from collections.abc import Callable
 from types import ModuleType
 from typing import TYPE_CHECKING, Any, ClassVar, cast
 
@@ -682,8 +683,16 @@ class FusedValueLearner(_FusedLearner, ValueLearner):
         slots[slot] = obs
         return self._out.copy()
 
-    def update(self, obs: np.ndarray, index: int, target: float, cut_trace: bool, reset: bool) -> ValueUpdateInfo:
-        self._sync()
+    def update(
+        self,
+        obs: np.ndarray,
+        index: int,
+        target: float,
+        cut_trace: bool,
+        reset: bool,
+        error: Callable[[], float] | None = None,
+    ) -> ValueUpdateInfo:
+        self._sync()  # (error: only for optimizers the fused backend does not run)
         index = int(index)
         if not 0 <= index < self.n_outputs:
             raise IndexError(f"output index {index} out of range for {self.n_outputs} outputs")

@@ -8,7 +8,7 @@ exactly (:class:`StepGuard`).
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any, ClassVar, cast
 
 import numpy as np
@@ -319,7 +319,15 @@ class AutogradValueLearner(ValueLearner):
     def values(self, obs: np.ndarray) -> np.ndarray:
         return self._forward(obs).detach().cpu().numpy()
 
-    def update(self, obs: np.ndarray, index: int, target: float, cut_trace: bool, reset: bool) -> ValueUpdateInfo:
+    def update(
+        self,
+        obs: np.ndarray,
+        index: int,
+        target: float,
+        cut_trace: bool,
+        reset: bool,
+        error: Callable[[], float] | None = None,
+    ) -> ValueUpdateInfo:
         q = self._forward(obs)[index]  # q̂(S, index; w)
         delta = float(target) - float(q.detach())  # δ = target − q̂(S, index)
         if not math.isfinite(delta):
@@ -332,7 +340,17 @@ class AutogradValueLearner(ValueLearner):
         q.backward()  # p.grad = ∇q̂(S, index)
         self._cache = []  # the graphs are freed by backward / stale after the step
         # z ← γλz + ∇q̂(S, index); w ← w + α_eff δ z; z ← 0 afterwards if reset
-        optimizer.step(delta, reset=reset)
+        if getattr(optimizer, "needs_error", False):  # Algorithm 2: δ again with each counterfactual weight
+            if error is None:
+                x = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
+
+                def error() -> float:  # (the target held fixed)
+                    with torch.no_grad():
+                        return float(target) - float(self.network(x)[0, index])
+
+            optimizer.step(delta, reset=reset, error=error)  # type: ignore[call-arg]
+        else:
+            optimizer.step(delta, reset=reset)
         scale, trace_norm = optimizer.last_step_scale[0], optimizer.last_trace_norm[0]
         if not (math.isfinite(trace_norm) and self._guard.finite()):
             self._guard.restore()  # the result is not finite: nothing of this step remains

@@ -151,6 +151,13 @@ class StreamAC(StreamAlgorithm):
         policy = self.policy_class(self.observation_space, self.action_space, self.lr_schedule, **policy_kwargs)
         if not isinstance(policy, StreamACPolicy):
             raise TypeError(f"StreamAC needs a StreamACPolicy subclass, got {type(policy).__name__}")
+        if getattr(policy.optimizer, "needs_error", False):
+            raise ValueError(
+                f"optimizer={self.optimizer!r} bounds the effective step size of a prediction's error (the paper's "
+                "Algorithm 2): the critic has one, the actor does not (its step, ∇log π scaled by δ, would go "
+                "unbounded and diverges within tens of steps on Pendulum). Use it with StreamQ, StreamSARSA or "
+                "StreamTD; Stream AC uses ObGD or AdaptiveObGD"
+            )
         self.policy = policy.to(self.device)
         gaussian = isinstance(self.action_space, spaces.Box)
         self._action_dim = int(np.prod(self.action_space.shape or (1,)))

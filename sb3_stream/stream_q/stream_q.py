@@ -79,7 +79,8 @@ class StreamQ(StreamAlgorithm):
     :param trace_cut: when a non-greedy action cuts the trace (Q(λ) only): ``"before_update"`` (the paper's
         Alg. 8: zeroed before that step's gradient is added) or ``"after_update"`` (the official code: zeroed
         after that step's update, so its δ still reaches the earlier pairs)
-    :param optimizer: ``"ObGD"``, ``"AdaptiveObGD"``, ``"Adam"`` / ``"SGD"`` (classic ablations) or a class
+    :param optimizer: ``"ObGD"``, ``"AdaptiveObGD"``, ``"Adam"`` / ``"SGD"`` (classic ablations), ``"Backtracking"``
+        (the paper's Algorithm 2, ``BacktrackingGD``: autograd backend, one error evaluation per try) or a class
     :param optimizer_kwargs: extra optimizer arguments
     :param layer_norm: LayerNorm before every hidden LeakyReLU
     :param sparse_init: SparseInit instead of dense LeCun initialization
@@ -266,16 +267,20 @@ class StreamQ(StreamAlgorithm):
         index, non_greedy = action
         target = reward if terminated else reward + self.gamma * self._next_value(next_obs, done)
         cut = self.trace_cut if non_greedy else None  # Watkins: a non-greedy action ends the greedy return
+
+        def error() -> float:  # δ again, the target included, with the weights as they are when called
+            q_now, q_next_now = network_values(self.policy.q_net, obs), network_values(self.policy.q_net, next_obs)
+            bootstrap = 0.0 if terminated else self._bootstrap_value(q_next_now)
+            return reward + self.gamma * bootstrap - float(q_now[index])
+
         info = self.learner.update(
-            obs, index, target, cut_trace=cut == "before_update", reset=done or cut == "after_update"
+            obs, index, target, cut_trace=cut == "before_update", reset=done or cut == "after_update", error=error
         )
         if not is_finite(info.delta, info.trace_norm):
             self._raise_divergence(info.delta, info.trace_norm)
         self._n_updates += 1
-        if self.overshoot_info:  # δ again, the target included, with the new weights
-            q_now, q_next_now = network_values(self.policy.q_net, obs), network_values(self.policy.q_net, next_obs)
-            bootstrap = 0.0 if terminated else self._bootstrap_value(q_next_now)
-            self._count_overshoot(info.delta, reward + self.gamma * bootstrap - float(q_now[index]))
+        if self.overshoot_info:
+            self._count_overshoot(info.delta, error())
 
     def _bootstrap_value(self, q_next: np.ndarray) -> float:
         """The bootstrap of a recomputed target: ``max_a q̂(S′, a)``."""

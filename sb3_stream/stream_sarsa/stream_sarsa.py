@@ -44,7 +44,8 @@ class StreamSARSA(StreamQ):
     :param exploration_final_eps: ε after ``exploration_fraction`` of the steps of ``learn``
     :param exploration_fraction: fraction of the ``total_timesteps`` of ``learn`` over which ε decays
         linearly (paper: 0.05)
-    :param optimizer: ``"ObGD"``, ``"AdaptiveObGD"``, ``"Adam"`` / ``"SGD"`` (classic ablations) or a class
+    :param optimizer: ``"ObGD"``, ``"AdaptiveObGD"``, ``"Adam"`` / ``"SGD"`` (classic ablations), ``"Backtracking"``
+        (the paper's Algorithm 2, ``BacktrackingGD``: autograd backend, one error evaluation per try) or a class
     :param optimizer_kwargs: extra optimizer arguments
     :param layer_norm: LayerNorm before every hidden LeakyReLU
     :param sparse_init: SparseInit instead of dense LeCun initialization

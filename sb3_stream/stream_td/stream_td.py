@@ -146,7 +146,8 @@ class StreamTD(StreamAlgorithm):
     :param gamma: discount factor γ of the prediction (horizon ≈ 1 / (1 − γ))
     :param lamda: eligibility-trace decay λ
     :param kappa: κ of the overshooting bound of ObGD
-    :param optimizer: ``"ObGD"``, ``"AdaptiveObGD"``, ``"Adam"`` / ``"SGD"`` (classic ablations) or a class
+    :param optimizer: ``"ObGD"``, ``"AdaptiveObGD"``, ``"Adam"`` / ``"SGD"`` (classic ablations), ``"Backtracking"``
+        (the paper's Algorithm 2, ``BacktrackingGD``: autograd backend, one error evaluation per try) or a class
     :param optimizer_kwargs: extra optimizer arguments
     :param layer_norm: LayerNorm before every hidden LeakyReLU
     :param sparse_init: SparseInit instead of dense LeCun initialization
@@ -323,15 +324,18 @@ class StreamTD(StreamAlgorithm):
     ) -> None:
         # δ = c + γ v̂(S′) − v̂(S), v̂(S′) = 0 if S′ is terminal (pre-update weights)
         target = reward if terminated else reward + self.gamma * float(self.learner.values(next_obs)[0])
-        info = self.learner.update(obs, 0, target, cut_trace=False, reset=done)
+
+        def error() -> float:  # δ again, the target included, with the weights as they are when called
+            v_next = 0.0 if terminated else float(network_values(self.policy.q_net, next_obs)[0])
+            return reward + self.gamma * v_next - float(network_values(self.policy.q_net, obs)[0])
+
+        info = self.learner.update(obs, 0, target, cut_trace=False, reset=done, error=error)
         if not is_finite(info.delta, info.trace_norm):
             self._raise_divergence(info.delta, info.trace_norm)
         self.last_prediction = (target - info.delta) * self._cumulant_scale()
         self._n_updates += 1
         if self.overshoot_info:
-            v_next = 0.0 if terminated else float(network_values(self.policy.q_net, next_obs)[0])
-            delta_after = reward + self.gamma * v_next - float(network_values(self.policy.q_net, obs)[0])
-            self._count_overshoot(info.delta, delta_after)
+            self._count_overshoot(info.delta, error())
 
     def learn(
         self: SelfStreamTD,
