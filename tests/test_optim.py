@@ -292,3 +292,20 @@ def test_backtracking_is_refused_by_stream_ac() -> None:
 
     with pytest.raises(ValueError, match="the critic has one, the actor does not"):
         StreamAC("MlpPolicy", "Pendulum-v1", optimizer="Backtracking")
+
+
+def test_backtracking_accepts_anti_corrections_unless_xi_min() -> None:
+    from sb3_stream.common.optim import BacktrackingGD
+
+    def run(**kwargs) -> BacktrackingGD:
+        w = torch.zeros(2, requires_grad=True)
+        optimizer = BacktrackingGD([w], max_backtracks=4, **kwargs)
+        (w.sum()).backward()
+        optimizer.step(1.0, error=lambda: 2.0)  # every try doubles the error: ξ = −1
+        return optimizer
+
+    assert run().last_step_scale == [1.0]  # the paper's loop only bounds overshooting
+    strict = run(xi_min=0.0)
+    assert strict.last_step_scale == [0.5**4] and strict.last_effective_step_size == -1.0
+    with pytest.raises(ValueError, match="Invalid xi_min"):
+        BacktrackingGD([torch.zeros(1, requires_grad=True)], xi_min=0.1, xi_max=0.05)

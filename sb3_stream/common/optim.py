@@ -400,6 +400,9 @@ class BacktrackingGD(_LastStepReport, Optimizer):
     :param xi_max: the largest effective step size accepted, ``ξ_max`` ∈ (0, 1] (paper's example: 0.05)
     :param beta: the backtracking factor β ∈ (0, 1)
     :param max_backtracks: the most reductions of α per step
+    :param xi_min: also backtrack while ``ξ < xi_min`` (e.g. 0: reject a step that makes the error worse). ``None``
+        (default): the paper's loop, which only bounds overshooting. With bootstrapped targets and traces a large
+        step can leave ``δ₊`` of the sign of ``δ`` and larger (``ξ < 0``), which the paper's loop accepts
     :param kappa: ignored (ObGD's κ has no meaning here; accepted so that the stream policies can pass it)
     """
 
@@ -415,6 +418,7 @@ class BacktrackingGD(_LastStepReport, Optimizer):
         xi_max: float = 0.05,
         beta: float = 0.5,
         max_backtracks: int = 30,
+        xi_min: float | None = None,
         kappa: float | None = None,
     ) -> None:
         _check_hyperparameters(lr, gamma, lamda, 1.0)
@@ -426,7 +430,10 @@ class BacktrackingGD(_LastStepReport, Optimizer):
             raise ValueError(f"Invalid max_backtracks={max_backtracks!r}: expected an integer >= 0")
         defaults = dict(lr=lr, gamma=gamma, lamda=lamda)
         super().__init__(_drop_key(params, "kappa"), defaults)
+        if xi_min is not None and not (math.isfinite(xi_min) and xi_min < xi_max):
+            raise ValueError(f"Invalid xi_min={xi_min!r}: expected None or a number below xi_max={xi_max!r}")
         self.xi_max, self.beta, self.max_backtracks = float(xi_max), float(beta), max_backtracks
+        self.xi_min = None if xi_min is None else float(xi_min)
         self._init_last_step_report()
 
     def _trace(self, p: Tensor) -> Tensor:
@@ -436,8 +443,14 @@ class BacktrackingGD(_LastStepReport, Optimizer):
         return state[TRACE_KEY]
 
     def _overshoots(self, delta: float, delta_after: float) -> bool:
-        """Whether the effective step size ``(δ − δ₊)/δ`` exceeds ``ξ_max`` (a non-finite ``δ₊`` counts)."""
-        return not math.isfinite(delta_after) or (delta - delta_after) / delta > self.xi_max
+        """
+        Whether the effective step size ``ξ = (δ − δ₊)/δ`` exceeds ``ξ_max`` (or is below ``xi_min``; a non-finite
+        ``δ₊`` counts).
+        """
+        if not math.isfinite(delta_after):
+            return True
+        xi = (delta - delta_after) / delta
+        return xi > self.xi_max or (self.xi_min is not None and xi < self.xi_min)
 
     @torch.no_grad()
     def step(  # type: ignore[override]
