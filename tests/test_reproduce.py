@@ -39,3 +39,11 @@ def test_a_scaled_down_suite_runs_and_writes_its_report(tmp_path: Path) -> None:
     assert (report_dir / "stream_barrier_stream_barrier.png").is_file() or list(report_dir.glob("*.png"))
     # a second call finds every run finished and only redraws
     assert main([*argv, "--report-dir", str(report_dir), "--num-cpus", "2"]) == 0
+    # a report from what has finished, running nothing (a run removed counts as missing, the others stay)
+    import shutil
+
+    shutil.rmtree(next((tmp_path / "results" / "ppo1").glob("*/seed_0")))
+    (report_dir / "stream_barrier.md").unlink()
+    assert main([*argv, "--report-dir", str(report_dir), "--report-only"]) == 0
+    partial = (report_dir / "stream_barrier.md").read_text()
+    assert "| ppo1 |" not in partial and "| stream_ac | 300 |" in partial

@@ -3,7 +3,7 @@ One-command reproductions of the paper's experiments, with a report next to the 
 
 ``python -m sb3_stream.experiments.reproduce --suite mujoco|minatar|minatar_official|dmc|atari|stream_barrier|timeout
 [--steps N] [--seeds K] [--results DIR] [--report-dir docs/reproduction] [--address ADDRESS] [--num-cpus N]
-[--dry-run]``
+[--dry-run] [--report-only]``
 
 A suite is a grid of the Ray sweep (:mod:`sb3_stream.experiments.sweep`: a private local Ray by default, one run per
 core, resumable: re-running the command skips finished runs and resumes interrupted ones from their checkpoints).
@@ -267,6 +267,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local Ray (default: all)")
     parser.add_argument("--retry-failed", action="store_true", help="re-run failed runs")
     parser.add_argument("--dry-run", action="store_true", help="write the grid and list the runs, run nothing")
+    parser.add_argument(
+        "--report-only",
+        action="store_true",
+        help="run nothing: write the report and figures from the runs finished so far (the others count as running)",
+    )
     args = parser.parse_args(argv)
 
     suite = SUITES[args.suite]
@@ -281,15 +286,19 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"  {run.key} ({run.n_timesteps} steps)")
         return 0
     start = time.time()
-    summary = run_sweep(
-        runs,
-        results,
-        address=args.address,
-        num_cpus=args.num_cpus,
-        retry_failed=args.retry_failed,
-        command=" ".join(["python -m sb3_stream.experiments.reproduce", *(argv if argv is not None else sys.argv[1:])]),
-    )
-    wall = _add_wall_time(results, time.time() - start)
+    summary = None
+    if not args.report_only:
+        summary = run_sweep(
+            runs,
+            results,
+            address=args.address,
+            num_cpus=args.num_cpus,
+            retry_failed=args.retry_failed,
+            command=" ".join(
+                ["python -m sb3_stream.experiments.reproduce", *(argv if argv is not None else sys.argv[1:])]
+            ),
+        )
+    wall = _add_wall_time(results, 0.0 if summary is None else time.time() - start)
     plots = results / "plots"
     written = make_plots(results, plots)
     report_dir = Path(args.report_dir)
@@ -308,6 +317,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     report = report_dir / f"{args.suite}.md"
     report.write_text(write_report(args.suite, suite, rows, results, figures, wall))
     print(report.read_text())
+    if summary is None:
+        return 0
     for key, error in summary.failed.items():
         print(f"[reproduce {args.suite}] failed {key}: {error.splitlines()[0] if error else '?'}")
     return 0 if summary.ok else 1
