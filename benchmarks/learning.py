@@ -1,6 +1,9 @@
 """
 Learning benchmark: train a stream-x agent for a number of steps and seeds and print, per run, the
-steps per second and the mean episode return over the last 10% of the steps.
+steps per second and the mean episode return over the last 10% of the steps, then the table of the
+reproduction reports (``python -m sb3_stream.experiments.reproduce``): per env and algorithm the budget, the seeds,
+the final return averaged over seeds with its 90% t-interval, the paper's value where a suite gives one, and the
+summed run time.
 
 Examples::
 
@@ -88,9 +91,45 @@ def main() -> None:
             f"{r['algo']:<12} {r['env']:<22} {r['seed']:>4} {r['backend']:<9} {r['steps_per_second']:>9.0f} "
             f"{r['episodes']:>8} {r['mean_return_last_10pct']:>17.1f}"
         )
+    print()
+    print(report_table(results))
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=2)
+
+
+def _paper_value(env_id: str, algo: str) -> str:
+    """The paper's value of the reproduction suites for (env, algorithm), with its source."""
+    from sb3_stream.experiments.reproduce import SUITES
+
+    for suite in SUITES.values():
+        if (env_id, algo) in suite.paper:
+            value, source = suite.paper[(env_id, algo)]
+            return f"{value:.0f} ({source})"
+    return "–"
+
+
+def report_table(results: list[dict[str, Any]]) -> str:
+    """The runs as the reproduction reports' Markdown table (one row per env and algorithm)."""
+    from sb3_stream.experiments.plot import t_interval
+
+    lines = [
+        "| env | algorithm | steps | seeds (done) | final return | 90% interval | paper | run time (sum) |",
+        "|---|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for r in results:
+        groups.setdefault((r["env"], r["algo"]), []).append(r)
+    for (env_id, algo), runs in groups.items():
+        finals = np.array([r["mean_return_last_10pct"] for r in runs], dtype=float)
+        mean, low, high = t_interval(finals)
+        hours = sum(r["steps"] / r["steps_per_second"] for r in runs) / 3600.0
+        done = int(np.isfinite(finals).sum())
+        lines.append(
+            f"| {env_id} | {algo} | {runs[0]['steps']:,} | {len(runs)} ({done}) | {mean:.1f} | [{low:.1f}, {high:.1f}] "
+            f"| {_paper_value(env_id, algo)} | {hours:.2f} h |"
+        )
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":
