@@ -173,6 +173,9 @@ def sb3_baseline(algo: str, env_id: str, steps: int) -> dict[str, Any]:
     if normalize:
         venv = VecNormalize(venv)
     cls = {"ppo": PPO, "sac": SAC, "dqn": DQN}[algo]
+    if "buffer_size" in params or algo in ("dqn", "sac"):  # (Atari's 1M frame stacks would need 26 GiB; a step's
+        # time does not depend on the buffer's size)
+        params["buffer_size"] = min(int(params.get("buffer_size", 1_000_000)), 100_000)
     learning_starts = int(params.get("learning_starts", 0))
     if "learning_starts" in params:
         params["learning_starts"] = min(learning_starts, 1000)  # measure the training regime, not warm-up
