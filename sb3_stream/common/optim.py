@@ -87,7 +87,42 @@ def _check_hyperparameters(lr: float, gamma: float, lamda: float, kappa: float) 
         raise ValueError(f"Invalid scaling factor kappa={kappa!r}: expected a finite number > 0")
 
 
-class ObGD(_LastStepReport, Optimizer):
+class _Traces:
+    """The eligibility traces of an optimizer, one per parameter in ``optimizer.state`` (ObGD, BacktrackingGD)."""
+
+    param_groups: list[dict[str, Any]]
+    state: Any
+
+    def _trace(self, p: Tensor) -> Tensor:
+        state = self.state[p]
+        if TRACE_KEY not in state:
+            state[TRACE_KEY] = torch.zeros_like(p, memory_format=torch.preserve_format)
+        return state[TRACE_KEY]
+
+    def _accumulate_traces(self, group: dict[str, Any]) -> tuple[list[Tensor], list[Tensor], float]:
+        """``z ← γλz + ∇f`` for every parameter of the group; returns params, traces, ‖z‖₁."""
+        decay = group["gamma"] * group["lamda"]
+        params, traces = [], []
+        for p in group["params"]:
+            z = self._trace(p)
+            z.mul_(decay)
+            if p.grad is not None:
+                z.add_(p.grad)
+            params.append(p)
+            traces.append(z)
+        # z.abs().sum() is faster and more accurate on CPU than vector_norm(z, 1)
+        norm = float(sum(float(z.abs().sum()) for z in traces))
+        return params, traces, norm
+
+    @torch.no_grad()
+    def reset_traces(self) -> None:
+        """Set every eligibility trace to zero."""
+        for group in self.param_groups:
+            for p in group["params"]:
+                self._trace(p).zero_()
+
+
+class ObGD(_Traces, _LastStepReport, Optimizer):
     """
     Overshooting-bounded Gradient Descent (Algorithm 3 of the stream-x paper) with accumulating
     eligibility traces.
@@ -118,27 +153,6 @@ class ObGD(_LastStepReport, Optimizer):
             _check_hyperparameters(group["lr"], group["gamma"], group["lamda"], group["kappa"])
         self._init_last_step_report()
 
-    def _trace(self, p: Tensor) -> Tensor:
-        state = self.state[p]
-        if TRACE_KEY not in state:
-            state[TRACE_KEY] = torch.zeros_like(p, memory_format=torch.preserve_format)
-        return state[TRACE_KEY]
-
-    def _accumulate_traces(self, group: dict[str, Any]) -> tuple[list[Tensor], list[Tensor], float]:
-        """``z ← γλz + ∇f`` for every parameter of the group; returns params, traces, ‖z‖₁."""
-        decay = group["gamma"] * group["lamda"]
-        params, traces = [], []
-        for p in group["params"]:
-            z = self._trace(p)
-            z.mul_(decay)
-            if p.grad is not None:
-                z.add_(p.grad)
-            params.append(p)
-            traces.append(z)
-        # z.abs().sum() is faster and more accurate on CPU than vector_norm(z, 1)
-        norm = float(sum(float(z.abs().sum()) for z in traces))
-        return params, traces, norm
-
     @torch.no_grad()
     def step(self, delta: float, reset: bool = False) -> None:  # type: ignore[override]
         """
@@ -152,13 +166,6 @@ class ObGD(_LastStepReport, Optimizer):
             params, traces, z_norm = self._accumulate_traces(group)
             if self._bounded_step(i, delta, z_norm, params, traces) and reset:
                 torch._foreach_zero_(traces)
-
-    @torch.no_grad()
-    def reset_traces(self) -> None:
-        """Set every eligibility trace to zero."""
-        for group in self.param_groups:
-            for p in group["params"]:
-                self._trace(p).zero_()
 
 
 class AdaptiveObGD(_LastStepReport, Optimizer):
@@ -377,7 +384,7 @@ def _drop_key(params: Iterable[Tensor] | Iterable[dict[str, Any]], key: str) -> 
     return out
 
 
-class BacktrackingGD(_LastStepReport, Optimizer):
+class BacktrackingGD(_Traces, _LastStepReport, Optimizer):
     """
     Bounding the effective step size with backtracking (Algorithm 2 of the stream-x paper, the "idealized
     optimizer" that motivates ObGD), with accumulating eligibility traces.
@@ -436,12 +443,6 @@ class BacktrackingGD(_LastStepReport, Optimizer):
         self.xi_min = None if xi_min is None else float(xi_min)
         self._init_last_step_report()
 
-    def _trace(self, p: Tensor) -> Tensor:
-        state = self.state[p]
-        if TRACE_KEY not in state:
-            state[TRACE_KEY] = torch.zeros_like(p, memory_format=torch.preserve_format)
-        return state[TRACE_KEY]
-
     def _overshoots(self, delta: float, delta_after: float) -> bool:
         """
         Whether the effective step size ``ξ = (δ − δ₊)/δ`` exceeds ``ξ_max`` (or is below ``xi_min``; a non-finite
@@ -467,21 +468,13 @@ class BacktrackingGD(_LastStepReport, Optimizer):
         if error is None:
             raise ValueError("BacktrackingGD.step needs error=, a function recomputing δ with the current weights")
         delta = float(delta)
-        params, traces, starts, rates = [], [], [], []
+        params, traces, rates = [], [], []
         for i, group in enumerate(self.param_groups):
-            decay = group["gamma"] * group["lamda"]
-            group_traces = []
-            for p in group["params"]:
-                z = self._trace(p)
-                z.mul_(decay)
-                if p.grad is not None:
-                    z.add_(p.grad)
-                params.append(p)
-                traces.append(z)
-                group_traces.append(z)
-                starts.append(p.detach().clone())
-                rates.append(group["lr"])
-            self.last_trace_norm[i] = float(sum(float(z.abs().sum()) for z in group_traces))
+            group_params, group_traces, self.last_trace_norm[i] = self._accumulate_traces(group)
+            params += group_params
+            traces += group_traces
+            rates += [group["lr"]] * len(group_params)
+        starts = [p.detach().clone() for p in params]
         factor, xi = 1.0, 0.0
         if delta != 0.0 and math.isfinite(delta):
             for tries in range(self.max_backtracks + 1):
@@ -497,13 +490,6 @@ class BacktrackingGD(_LastStepReport, Optimizer):
         self.last_effective_step_size = xi
         if reset:
             torch._foreach_zero_(traces)
-
-    @torch.no_grad()
-    def reset_traces(self) -> None:
-        """Set every eligibility trace to zero."""
-        for group in self.param_groups:
-            for p in group["params"]:
-                self._trace(p).zero_()
 
 
 #: Names accepted by the ``optimizer`` argument of the stream algorithms.
