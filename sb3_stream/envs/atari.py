@@ -32,10 +32,10 @@ rewards). The wrapper chain, innermost first, composed from gymnasium / ``ale_py
 
 By default (``preprocessing="ale"``) steps 3–8 run in one wrapper, :class:`AtariPreprocessing`, which drives ALE
 directly with the same semantics (the same ALE calls in the same order, the same rewards, ends and ``Monitor``
-records) at about half the cost of the wrappers per step; its frames are ALE's grayscale screens max-pooled
-(the wrappers max-pool RGB, then convert with OpenCV: a level or two apart on a few pixels) and resized exactly as
-``cv2.INTER_AREA`` does. ``preprocessing="wrappers"`` composes the SB3 / Gymnasium wrappers listed above (the
-reference; both are tested against each other).
+records) at about 70% of the wrappers' cost per step (1.23× ALE's own frameskip-4 step against 1.74×); its
+frames are ALE's grayscale screens max-pooled (the wrappers max-pool RGB, then convert with OpenCV: a level or two
+apart on a few pixels) and resized exactly as ``cv2.INTER_AREA`` does. ``preprocessing="wrappers"`` composes the
+SB3 / Gymnasium wrappers listed above (the reference; both are tested against each other).
 
 Rewards are never clipped and pixels are left in ``[0, 255]``: the stream-x algorithms normalize
 observations and scale rewards with running statistics instead. With SB3, use
@@ -118,7 +118,7 @@ def make_atari_env(
     :param fire_on_reset: press ``FIRE`` on reset in games that need it to start
     :param repeat_action_probability: ALE's sticky-action probability (paper: 0)
     :param monitor_kwargs: keyword arguments of SB3's ``Monitor`` (e.g. ``filename``)
-    :param preprocessing: ``"ale"`` (:class:`AtariPreprocessing`: one wrapper driving ALE, about half the cost
+    :param preprocessing: ``"ale"`` (:class:`AtariPreprocessing`: one wrapper driving ALE, about 70% of the cost
         per step) or ``"wrappers"`` (SB3's wrappers, the reference): the same steps, see :func:`wrap_atari`
     :param make_kwargs: further keyword arguments of ``gymnasium.make`` (e.g. ``render_mode``,
         ``full_action_space``); ``frameskip`` is fixed to 1 (use ``frame_skip``)
