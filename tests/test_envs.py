@@ -458,3 +458,38 @@ def test_ett_real_series() -> None:
     assert n_steps == env.n_steps and np.all(np.isfinite(state))
     returns = ett_discounted_returns(env.cumulants, 0.99)
     assert returns.shape == (env.n_steps,) and np.all(np.isfinite(returns))
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        {"terminal_on_life_loss": False},
+        {"fire_on_reset": False, "noop_max": 0},
+        {"frame_skip": 3, "frame_stack": 2, "screen_size": 64},
+        {"frame_skip": 1},
+    ],
+)
+def test_atari_preprocessing_options_match_the_wrappers(options: dict) -> None:
+    fast = make_atari_env("ALE/Breakout-v5", **options)
+    reference = make_atari_env("ALE/Breakout-v5", preprocessing="wrappers", **options)
+    assert isinstance(fast, AtariPreprocessing) and fast.observation_space == reference.observation_space
+    (obs, _), (ref_obs, _) = fast.reset(seed=5), reference.reset(seed=5)
+    np.testing.assert_array_equal(obs, ref_obs)
+    rng = np.random.default_rng(1)
+    ends = 0
+    for _ in range(1200):
+        action = int(rng.integers(fast.action_space.n))
+        obs, reward, terminated, truncated, info = fast.step(action)
+        ref_obs, ref_reward, ref_terminated, ref_truncated, ref_info = reference.step(action)
+        assert (reward, terminated, truncated, info["lives"]) == (
+            ref_reward,
+            ref_terminated,
+            ref_truncated,
+            ref_info["lives"],
+        )
+        np.testing.assert_array_equal(obs, ref_obs)  # (Breakout: the two grayscale conversions agree)
+        if terminated or truncated:
+            ends += 1
+            (obs, _), (ref_obs, _) = fast.reset(), reference.reset()
+            np.testing.assert_array_equal(obs, ref_obs)
+    assert ends >= 1
