@@ -291,7 +291,7 @@ class ObservationNormalizer(nn.Module):
         if statistics not in OBS_STATISTICS:
             raise ValueError(f"Invalid observation statistics {statistics!r}: expected one of {OBS_STATISTICS}")
         self.per_frame = statistics == "per_frame"
-        if self.per_frame and (time_feature or len(shape) < 2 or shape[0] < 1):
+        if self.per_frame and (time_feature or len(shape) < 2):
             raise ValueError(
                 "Per-frame statistics need observations that stack frames along their first axis (shape (k, ...) "
                 f"with at least 2 dims, no time feature); the observation space has shape {shape}"
@@ -374,6 +374,15 @@ class ObservationNormalizer(nn.Module):
             return torch.cat([normalized, obs[:, self.n_stats :].float()], dim=1)
         return normalized
 
+    def _flat_buffers(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Flat numpy views of the buffers ``mean``, ``p`` and ``count`` (rebuilt if the buffers were replaced)."""
+        views = self._views
+        if views is None or views[0] is not self._buffers["mean"]:  # (buffers are replaced together)
+            self._storage()
+            views = self._views
+            assert views is not None
+        return views[4], views[5], views[6]
+
     def update_normalize(self, obs: np.ndarray, where: str = "environment", episode_start: bool = False) -> np.ndarray:
         """
         The training path: add one observation to the statistics (when enabled), then normalize it. With per-frame
@@ -393,19 +402,13 @@ class ObservationNormalizer(nn.Module):
         x = obs[0]
         if x.ndim != 1:
             x = x.reshape(-1)
-        views = self._views
-        if views is None or views[0] is not self._buffers["mean"]:  # (buffers are replaced together)
-            self._storage()
-            views = self._views
-            assert views is not None
-        mean, p, count = views[4], views[5], views[6]
+        mean, p, count = self._flat_buffers()
         flat_out = out.reshape(-1)  # (the kernel copies the time feature, past the statistics)
         enabled = self.enabled
         # the kernel of WelfordMeanVar.normalize_one, called directly on the buffers (once per env step)
         new_count = welford_kernel()(x, mean, p, int(count[0]), enabled, enabled, self.epsilon, flat_out)
         if new_count < 0:
-            check_finite(np.asarray(obs), where=where)
-            raise NonFiniteInputError(f"The {where} returned a non-finite observation: {obs!r}")
+            _raise_non_finite(obs, where)
         count[0] = new_count
         return out
 
@@ -425,18 +428,12 @@ class ObservationNormalizer(nn.Module):
                     "FrameStackObservation stacks them). Use normalize_observations='per_entry' for other "
                     "observations."
                 )
-        views = self._views
-        if views is None or views[0] is not self._buffers["mean"]:
-            self._storage()
-            views = self._views
-            assert views is not None
-        mean, p, count = views[4], views[5], views[6]
+        mean, p, count = self._flat_buffers()
         enabled, eps, kernel = self.enabled, self.epsilon, welford_kernel()
         finite = not (start and frames.dtype.kind == "f" and not np.isfinite(frames).all())
         new_count = kernel(frames[-1], mean, p, int(count[0]), enabled, enabled, eps, stacked[-1]) if finite else -1
         if new_count < 0:
-            check_finite(np.asarray(obs), where=where)
-            raise NonFiniteInputError(f"The {where} returned a non-finite observation: {obs!r}")
+            _raise_non_finite(obs, where)
         count[0] = new_count
         if start:  # the older frames of a new stack, with the statistics the newest was normalized with
             for j in range(len(frames) - 1):
@@ -446,6 +443,11 @@ class ObservationNormalizer(nn.Module):
             stacked[:-1] = previous[1][1:]
         self._stack = (frames[1:].copy(), stacked)
         return out
+
+
+def _raise_non_finite(obs: np.ndarray, where: str) -> None:
+    check_finite(np.asarray(obs), where=where)
+    raise NonFiniteInputError(f"The {where} returned a non-finite observation: {obs!r}")
 
 
 def stacks_frames(venv: VecEnv) -> bool:
