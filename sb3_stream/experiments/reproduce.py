@@ -81,7 +81,8 @@ SUITES: dict[str, Suite] = {
     ),
     "minatar": Suite(
         "Stream Q(λ) on the five MinAtar games; Stream AC(λ) and Stream SARSA(λ) on Breakout (paper Fig. 4, 13: 5M "
-        "steps).",
+        "steps). The paper reports MinAtar only as learning curves; its text gives no final values, so the table has "
+        "no paper column entries.",
         (
             Entry("stream_q", _MINATAR, 2_000_000),
             Entry("stream_ac", ("MinAtar/Breakout-v1",), 2_000_000),
@@ -89,7 +90,9 @@ SUITES: dict[str, Suite] = {
         ),
     ),
     "dmc": Suite(
-        "Stream AC(λ) on DM Control (paper Fig. 2 and 5: 20M steps).",
+        "Stream AC(λ) on DM Control (paper Fig. 2, 5 and 12: 20M steps). Of these four tasks only cheetah-run has a "
+        "value to compare with (read off the official repository's figure); the paper's text gives none for the "
+        "others.",
         (Entry("stream_ac", _DMC, 1_000_000),),
         paper={("dm_control/cheetah-run-v0", "stream_ac"): (715.0, OFFICIAL_FIGURE)},
     ),
