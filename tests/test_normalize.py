@@ -141,6 +141,46 @@ def test_non_finite_inputs_raise() -> None:
         venv.step(np.array([0]))
 
 
+class BoolGridEnv(gym.Env):
+    """Random boolean grids (MinAtar's raw observation type), or the same grids as float32 (``as_float``)."""
+
+    def __init__(self, as_float: bool = False) -> None:
+        dtype = np.float32 if as_float else np.bool_
+        self.observation_space = gym.spaces.Box(0, 1, (3, 4), dtype)
+        self.action_space = gym.spaces.Discrete(2)
+        self.dtype, self.rng, self.t = dtype, np.random.default_rng(0), 0
+
+    def _obs(self) -> np.ndarray:
+        return (self.rng.random((3, 4)) < 0.3).astype(self.dtype)
+
+    def reset(self, *, seed=None, options=None):
+        self.t = 0
+        return self._obs(), {}
+
+    def step(self, action):
+        self.t += 1
+        obs = self._obs()
+        return obs, float(obs.sum()) - float(action), self.t >= 25, False, {}
+
+
+@pytest.mark.parametrize("algo", ["StreamAC", "StreamQ"])
+def test_boolean_observations_are_normalized_as_numbers(algo: str, backend: str) -> None:
+    """A Box of bools (MinAtar's raw grids) trains exactly as the same grids given as float32 0/1."""
+    import sb3_stream
+
+    models = [
+        getattr(sb3_stream, algo)("MlpPolicy", BoolGridEnv(as_float), seed=3, backend=backend, time_feature=False)
+        for as_float in (False, True)
+    ]
+    for model in models:
+        model.learn(120)
+    for a, b in zip(models[0].policy.state_dict().values(), models[1].policy.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    grid = BoolGridEnv().reset()[0]
+    actions = [model.predict(obs, deterministic=True)[0] for model, obs in zip(models, (grid, grid.astype(np.float32)))]
+    assert actions[0] == actions[1]
+
+
 def test_stream_vec_env_matches_dummy_vec_env() -> None:
     from sb3_stream.common.vec_env import StreamVecEnv
 

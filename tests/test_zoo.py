@@ -240,6 +240,7 @@ def test_params_and_policy_kwargs_reach_the_model(tmp_path: Path) -> None:
     [
         ("stream_ac", "Hopper-v4", [128, 128, 128, 128, 3, 3, 1]),  # actor, critic 128×128; mean, std, v heads
         ("stream_q", "MinAtar/Breakout-v1", [128, 3]),  # conv 16 (1024 features) → FC 128 → q
+        ("stream_ac", "MinAtar/Breakout-v1", [128, 128, 3, 1]),  # actor and critic each conv 16 → FC 128
         ("classic_sarsa", "MinAtar/Breakout-v1", [128, 3]),
         ("stream_q", "ALE/Breakout-v5", [256, 128, 4]),  # 3 convs → FC 256 → FC 128 → q
         ("dqn", "MinAtar/Breakout-v1", [128, 3, 128, 3]),  # Young & Tian's DQN (q_net and q_net_target)

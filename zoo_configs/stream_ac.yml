@@ -62,6 +62,21 @@ dm_control/walker-run-v0: *stream_ac_dmc
 dm_control/walker-stand-v0: *stream_ac_dmc
 dm_control/walker-walk-v0: *stream_ac_dmc
 
+# === MinAtar (the issue's Stream AC runs on Breakout; paper Fig. 4, 13 use Stream Q / SARSA) ===
+# float32 channels-first (C, 10, 10) grids; actor and critic each a conv 16 3×3 → FC 128 body (MinAtarCNN,
+# picked from the observation shape) with its own head; softmax policy; no time feature, as for Stream Q.
+MinAtar/Asterix-v1: &stream_ac_minatar
+  <<: *stream_ac
+  policy: CnnPolicy
+  n_timesteps: !!float 5e6
+  time_feature: false
+  policy_kwargs: "dict(net_arch=dict(pi=[128], vf=[128]))"
+  env_wrapper: sb3_stream.envs.MinAtarObservation
+MinAtar/Breakout-v1: *stream_ac_minatar
+MinAtar/Freeway-v1: *stream_ac_minatar
+MinAtar/Seaquest-v1: *stream_ac_minatar
+MinAtar/SpaceInvaders-v1: *stream_ac_minatar
+
 # === Classic control (quick runs, tests; the official code's classic-control scripts) ===
 CartPole-v1: &stream_ac_classic
   <<: *stream_ac

@@ -134,6 +134,11 @@ def welford_kernel() -> Any:
     return _WELFORD_KERNEL
 
 
+def _numbers(x: np.ndarray) -> np.ndarray:
+    """``x`` for the kernel: a boolean array (MinAtar's raw grids) as its 0 / 1 bytes, any other as it is."""
+    return x.view(np.uint8) if x.dtype == np.bool_ else x
+
+
 class WelfordMeanVar:
     """
     Running sample mean and unbiased variance (Welford 1962; the paper's ``SampleMeanVar``, Alg. 4).
@@ -210,7 +215,7 @@ class WelfordMeanVar:
         :param epsilon: ε added to the variance
         :return: ``False`` (statistics untouched) when ``x`` holds NaN / Inf
         """
-        flat = x.reshape(-1)
+        flat = _numbers(x.reshape(-1))
         count = welford_kernel()(
             flat, self.mean.reshape(-1), self.p.reshape(-1), self.count, update, normalize, epsilon, out
         )
@@ -399,7 +404,7 @@ class ObservationNormalizer(nn.Module):
         if self.per_frame:
             return self._update_normalize_frame(obs, where, episode_start)
         out = np.empty(obs.shape, dtype=np.float32)
-        x = obs[0]
+        x = _numbers(obs[0])
         if x.ndim != 1:
             x = x.reshape(-1)
         mean, p, count = self._flat_buffers()
@@ -414,7 +419,7 @@ class ObservationNormalizer(nn.Module):
 
     def _update_normalize_frame(self, obs: np.ndarray, where: str, episode_start: bool) -> np.ndarray:
         """:meth:`update_normalize` with per-frame statistics."""
-        frames = obs[0].reshape(obs.shape[1], -1)
+        frames = _numbers(obs[0]).reshape(obs.shape[1], -1)
         out = np.empty(obs.shape, dtype=np.float32)
         stacked = out.reshape(frames.shape)
         previous = self._stack
