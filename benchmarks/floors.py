@@ -56,6 +56,16 @@ def machine_rates(matmul_size: int = 1024, copy_mib: int = 256, repeats: int = 5
     return {"macs_per_second": macs, "copy_bytes_per_second": 2 * src.nbytes * 2 / best}
 
 
+def _seconds(fn: Callable[[], Any], times: int) -> float:
+    start = time.perf_counter()
+    for _ in range(times):
+        fn()
+    return time.perf_counter() - start
+
+
+Shape = tuple[int, int, int]
+
+
 def _best_mm(shape: Shape, repeats: int) -> float:
     """The best of ``repeats`` timings of one ``torch.mm`` of an ``M × K`` by a ``K × N`` matrix, in seconds."""
     m, k, n = shape
@@ -69,16 +79,6 @@ def _best_add(size: int, repeats: int) -> float:
     w, z = torch.randn(size), torch.randn(size)
     w.add_(z, alpha=1e-9)
     return min(_seconds(lambda: w.add_(z, alpha=1e-9), 1) for _ in range(repeats))
-
-
-def _seconds(fn: Callable[[], Any], times: int) -> float:
-    start = time.perf_counter()
-    for _ in range(times):
-        fn()
-    return time.perf_counter() - start
-
-
-Shape = tuple[int, int, int]
 
 
 def _layer_shapes(network: nn.Module, obs: torch.Tensor) -> list[Shape]:
