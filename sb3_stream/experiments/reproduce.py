@@ -137,7 +137,9 @@ SUITES: dict[str, Suite] = {
         "The stream barrier (paper Fig. 2): Stream AC vs PPO1 and classic AC on Hopper; Stream Q vs DQN1 and classic "
         "Q on MinAtar Breakout. SAC1 is left out: it runs at about 190 steps/s on Hopper here (`python -m "
         "sb3_stream.zoo train --algo sac1 --env Hopper-v4`), so 500k steps × 3 seeds would take about 7 CPU-hours, "
-        "against minutes for Stream AC.",
+        "against minutes for Stream AC. The paper's Fig. 2 shows the barrier on MuJoCo, DM Control and Atari; of "
+        "MinAtar it says that neither classic Q(λ) nor DQN1 failed there (Sec. 4.2, Fig. 4: the tasks are 'not "
+        "challenging enough to study stream barrier'), with Stream Q better than both in most games.",
         (
             Entry("stream_ac", ("Hopper-v4",), 500_000),
             Entry("ppo1", ("Hopper-v4",), 500_000),
