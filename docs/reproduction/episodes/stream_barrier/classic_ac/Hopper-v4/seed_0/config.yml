@@ -1,0 +1,35 @@
+!!python/object/apply:collections.OrderedDict
+- - - entropy_coef
+    - 0.01
+  - - gamma
+    - 0.99
+  - - lamda
+    - 0.8
+  - - layer_norm
+    - false
+  - - learning_rate
+    - 1.0e-07
+  - - n_timesteps
+    - 20000000.0
+  - - normalize_observations
+    - false
+  - - optimizer
+    - Adam
+  - - optimizer_kwargs
+    - betas:
+      - 0.9
+      - 0.999
+      eps: 0.0001
+  - - policy
+    - MlpPolicy
+  - - policy_kwargs
+    - dict(net_arch=dict(pi=[128, 128], vf=[128, 128]))
+  - - scale_rewards
+    - false
+  - - sparse_init
+    - false
+  - - time_feature
+    - true
+  - - vec_env_wrapper
+    - - sb3_stream.common.normalize.VecTimeFeature:
+          max_episode_steps: 1000

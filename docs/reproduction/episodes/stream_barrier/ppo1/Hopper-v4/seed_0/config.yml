@@ -1,0 +1,31 @@
+!!python/object/apply:collections.OrderedDict
+- - - batch_size
+    - 1
+  - - clip_range
+    - 0.2
+  - - ent_coef
+    - 0.0
+  - - gae_lambda
+    - 0.95
+  - - gamma
+    - 0.99
+  - - learning_rate
+    - 0.0003
+  - - max_grad_norm
+    - 0.5
+  - - n_envs
+    - 1
+  - - n_epochs
+    - 1
+  - - n_steps
+    - 1
+  - - n_timesteps
+    - 20000000.0
+  - - normalize
+    - true
+  - - normalize_advantage
+    - false
+  - - policy
+    - MlpPolicy
+  - - vf_coef
+    - 0.5

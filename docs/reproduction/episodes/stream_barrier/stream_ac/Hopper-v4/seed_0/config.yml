@@ -1,0 +1,34 @@
+!!python/object/apply:collections.OrderedDict
+- - - actor_kappa
+    - 3.0
+  - - critic_kappa
+    - 2.0
+  - - entropy_coef
+    - 0.01
+  - - gamma
+    - 0.99
+  - - lamda
+    - 0.8
+  - - layer_norm
+    - true
+  - - learning_rate
+    - 1.0
+  - - n_timesteps
+    - 20000000.0
+  - - normalize_observations
+    - true
+  - - optimizer
+    - ObGD
+  - - policy
+    - MlpPolicy
+  - - policy_kwargs
+    - dict(net_arch=dict(pi=[128, 128], vf=[128, 128]))
+  - - scale_rewards
+    - true
+  - - sparse_init
+    - true
+  - - time_feature
+    - true
+  - - vec_env_wrapper
+    - - sb3_stream.common.normalize.VecTimeFeature:
+          max_episode_steps: 1000

@@ -1,0 +1,35 @@
+!!python/object/apply:collections.OrderedDict
+- - - env_wrapper
+    - sb3_stream.envs.MinAtarObservation
+  - - exploration_final_eps
+    - 0.01
+  - - exploration_fraction
+    - 0.05
+  - - exploration_initial_eps
+    - 1.0
+  - - gamma
+    - 0.99
+  - - kappa
+    - 2.0
+  - - lamda
+    - 0.8
+  - - layer_norm
+    - true
+  - - learning_rate
+    - 1.0
+  - - n_timesteps
+    - 5000000.0
+  - - normalize_observations
+    - true
+  - - optimizer
+    - ObGD
+  - - policy
+    - CnnPolicy
+  - - policy_kwargs
+    - dict(net_arch=[128])
+  - - scale_rewards
+    - true
+  - - sparse_init
+    - true
+  - - time_feature
+    - false
