@@ -1,0 +1,33 @@
+!!python/object/apply:collections.OrderedDict
+- - - batch_size
+    - 1
+  - - buffer_size
+    - 1
+  - - env_wrapper
+    - sb3_stream.envs.MinAtarObservation
+  - - exploration_final_eps
+    - 0.05
+  - - exploration_fraction
+    - 0.5
+  - - exploration_initial_eps
+    - 1.0
+  - - gamma
+    - 0.99
+  - - gradient_steps
+    - 1
+  - - learning_rate
+    - 0.00025
+  - - learning_starts
+    - 0
+  - - max_grad_norm
+    - 10000000000.0
+  - - n_timesteps
+    - 5000000.0
+  - - policy
+    - MlpPolicy
+  - - policy_kwargs
+    - dict(features_extractor_class=MinAtarBaselineCNN, net_arch=[128])
+  - - target_update_interval
+    - 500
+  - - train_freq
+    - 1
