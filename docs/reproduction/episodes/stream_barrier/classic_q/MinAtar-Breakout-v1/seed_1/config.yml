@@ -1,0 +1,40 @@
+!!python/object/apply:collections.OrderedDict
+- - - env_wrapper
+    - sb3_stream.envs.MinAtarObservation
+  - - exploration_final_eps
+    - 0.01
+  - - exploration_fraction
+    - 0.05
+  - - exploration_initial_eps
+    - 1.0
+  - - gamma
+    - 0.99
+  - - kappa
+    - 2.0
+  - - lamda
+    - 0.8
+  - - layer_norm
+    - false
+  - - learning_rate
+    - 1.0e-05
+  - - n_timesteps
+    - 5000000.0
+  - - normalize_observations
+    - false
+  - - optimizer
+    - Adam
+  - - optimizer_kwargs
+    - betas:
+      - 0.9
+      - 0.999
+      eps: 0.0001
+  - - policy
+    - CnnPolicy
+  - - policy_kwargs
+    - dict(net_arch=[128])
+  - - scale_rewards
+    - false
+  - - sparse_init
+    - false
+  - - time_feature
+    - false
